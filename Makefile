@@ -1,0 +1,41 @@
+# liplab — set-up and main entry points.
+#   make reproduce   create .venv, install everything, run the main job on the default data
+#   make test        same set-up, then the test suite
+#   make test-dcc    build the Blender (bpy) venv and run the DCC import tests
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.liplab-installed
+PROFILE ?= default
+
+.PHONY: reproduce test test-slow test-dcc sysdeps venv clean
+
+# Open3D's wheel links libusb-1.0 (a system library); install it when missing.
+sysdeps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  echo "liplab: installing system library libusb-1.0-0 (needed by Open3D)"; \
+	  SUDO=""; [ "$$(id -u)" = "0" ] || SUDO=sudo; \
+	  $$SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || \
+	  ( $$SUDO apt-get update -q >/dev/null && $$SUDO apt-get install -y -q libusb-1.0-0 >/dev/null ); \
+	fi
+
+$(STAMP): pyproject.toml
+	$(MAKE) --no-print-directory sysdeps
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+reproduce: $(STAMP)
+	$(BIN)/liplab reproduce --profile $(PROFILE)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

@@ -1,0 +1,5 @@
+import sys
+
+from liplab.cli import main
+
+sys.exit(main())

@@ -1,0 +1,48 @@
+"""Logging and progress bars shared by every stage.
+
+``log`` writes ``liplab: <message>`` lines to stderr (what was written where);
+``progress`` wraps tqdm so long loops show a bar on a terminal and stay quiet
+in CI logs unless ``LIPLAB_PROGRESS=1``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from typing import Iterable, TypeVar
+
+T = TypeVar("T")
+
+logger = logging.getLogger("liplab")
+if not logger.handlers:
+    _handler = logging.StreamHandler(sys.stderr)
+    _handler.setFormatter(logging.Formatter("liplab: %(message)s"))
+    logger.addHandler(_handler)
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+
+
+def log(message: str) -> None:
+    """Report one line to the user (stderr)."""
+    logger.info(message)
+
+
+def warn(message: str) -> None:
+    """Report a warning line to the user (stderr)."""
+    logger.warning("warning: %s", message)
+
+
+def _progress_enabled() -> bool:
+    flag = os.environ.get("LIPLAB_PROGRESS")
+    if flag is not None:
+        return flag not in ("0", "", "false", "no")
+    return sys.stderr.isatty()
+
+
+def progress(iterable: Iterable[T], *, desc: str, total: int | None = None, unit: str = "frame") -> Iterable[T]:
+    """tqdm progress bar over ``iterable`` (disabled when stderr is not a terminal)."""
+    from tqdm.auto import tqdm
+
+    return tqdm(iterable, desc=f"liplab {desc}", total=total, unit=unit, disable=not _progress_enabled(),
+                leave=False, dynamic_ncols=True)
