@@ -34,18 +34,46 @@ def atomic_path(final: str | os.PathLike, *, overwrite: bool = True) -> Iterator
         raise InputError(f"output folder is not writable: {folder}")
     if final.exists() and not overwrite:
         raise InputError(f"{final} already exists (use --overwrite to replace it)")
-    fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=f".tmp{final.suffix}", dir=folder)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = None
     try:
+        # Ctrl-C / SIGTERM between mkstemp and the assignment would leak the temporary file: hold the
+        # signals back for those few instructions (a pending signal is raised right after, inside this try).
+        with _signals_deferred():
+            fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=f".tmp{final.suffix}", dir=folder)
+            tmp_path = Path(tmp)
+            os.close(fd)
         yield tmp_path
         if not tmp_path.exists() or tmp_path.stat().st_size == 0:
             raise InputError(f"nothing was written for {final}")
+        # mkstemp creates 0600 files; give the result the mode a plain open() would (0666 & ~umask).
+        os.chmod(tmp_path, 0o666 & ~_umask())
         os.replace(tmp_path, final)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp_path.unlink()
+        if tmp_path is not None:
+            with contextlib.suppress(FileNotFoundError):
+                tmp_path.unlink()
         raise
+
+
+@contextlib.contextmanager
+def _signals_deferred():
+    import signal
+
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    if not hasattr(signal, "pthread_sigmask"):  # pragma: no cover - non-POSIX
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_bytes(final: str | os.PathLike, data: bytes, *, overwrite: bool = True) -> Path:

@@ -14,9 +14,22 @@ from typing import Iterable, TypeVar
 
 T = TypeVar("T")
 
+
+class _CurrentStderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is *now* (test capture, redirection after import)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value):
+        pass
+
+
 logger = logging.getLogger("liplab")
 if not logger.handlers:
-    _handler = logging.StreamHandler(sys.stderr)
+    _handler = _CurrentStderrHandler()
     _handler.setFormatter(logging.Formatter("liplab: %(message)s"))
     logger.addHandler(_handler)
     logger.setLevel(logging.INFO)

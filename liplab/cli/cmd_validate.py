@@ -1,0 +1,37 @@
+"""`liplab validate PATH`: liplab's checks plus OpenUSD's validators; non-zero exit on any error."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+NAME = "validate"
+HELP = "check a dataset, subject or take (liplab checks + pxr.UsdValidation); exit 1 on errors"
+DESCRIPTION = """Validate a dataset folder, a subject folder, a take (.usdc) or any USD layer.
+
+liplab's checks: stage metadata (cm, Y up, fps, frame range, default prim),
+triangle topology and index ranges, finite points, one frame count for every
+series, cameras, asset paths inside the dataset root and present on disk, image
+sizes against the cameras. Then every validator registered with
+pxr.UsdValidation. Exit status: 0 clean, 1 errors found (or warnings with
+--strict), 2 the path could not be read."""
+
+
+def add_arguments(p):
+    p.add_argument("path", type=Path, help="dataset folder, subject folder, take file or USD layer")
+    p.add_argument("--strict", action="store_true", help="treat warnings as errors")
+    p.add_argument("--quick", action="store_true", help="skip reading every frame's points (NaN/Inf check)")
+    p.add_argument("--no-usd-validators", dest="usd_validators", action="store_false",
+                   help="run only liplab's own checks")
+
+
+def run(args) -> int:
+    from liplab.dataset.validate import validate_path
+
+    report = validate_path(args.path, usd_validators=args.usd_validators, deep=not args.quick)
+    for issue in report.issues:
+        print(issue)
+    n_err, n_warn = len(report.errors), len(report.warnings)
+    print(f"validated {len(report.checked)} layer(s): {n_err} error(s), {n_warn} warning(s)")
+    if n_err or (args.strict and n_warn):
+        return 1
+    return 0

@@ -1,0 +1,114 @@
+"""Opening and saving USD layers safely (fresh reads, atomic writes).
+
+Layers are opened with ``Sdf.Layer.OpenAsAnonymous``: that bypasses Sdf's
+layer registry, so a file replaced on disk (by another process, or by an
+earlier ``save`` in this one) is always read fresh instead of coming back
+stale from the cache. Layers are written with ``layer.Export`` to a temporary
+file in the destination folder and renamed over the destination
+(:func:`liplab.io_utils.atomic_path`), so a crash or Ctrl-C never leaves a
+half-written layer under the final name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+from pathlib import Path
+
+from pxr import Sdf, Tf, Usd, UsdGeom
+
+from liplab.errors import InputError
+from liplab.io_utils import atomic_path
+
+METERS_PER_UNIT = 0.01  # centimetres
+UP_AXIS = "Y"
+
+_NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_FILE_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+
+
+def check_identifier(name: str, what: str) -> str:
+    """``name`` if it is a valid USD prim/property identifier, else InputError."""
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise InputError(f"{what} {name!r} is not a valid name (letters, digits and _, not starting with a digit)")
+    return name
+
+
+def check_file_name(name: str, what: str) -> str:
+    """``name`` if it is usable as a subject/take file or folder name, else InputError."""
+    if not isinstance(name, str) or not _FILE_NAME_RE.match(name) or name in (".", ".."):
+        raise InputError(f"{what} {name!r} is not a valid name (letters, digits, '_', '-', '.')")
+    return name
+
+
+def open_layer(path: str | Path, what: str = "USD file") -> Sdf.Layer:
+    """Read ``path`` into a fresh anonymous layer; InputError if missing or unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} not found: {path}")
+    if path.stat().st_size == 0:
+        raise InputError(f"{what} is empty: {path}")
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))
+    except Tf.ErrorException as err:
+        first = str(err).strip().splitlines()[-1] if str(err).strip() else "unreadable"
+        raise InputError(f"{what} {path} is corrupt or not a USD layer ({first.strip()[:160]})") from None
+    if layer is None:
+        raise InputError(f"{what} {path} is corrupt or not a USD layer")
+    return layer
+
+
+def open_stage(layer: Sdf.Layer) -> Usd.Stage:
+    """A stage over ``layer`` alone (edits go to ``layer``)."""
+    return Usd.Stage.Open(layer, Usd.Stage.LoadAll)
+
+
+def export_layer(layer: Sdf.Layer, final: str | Path, *, overwrite: bool = True) -> Path:
+    """Write ``layer`` to ``final`` atomically (format from the suffix: .usda text, .usdc crate)."""
+    final = Path(final)
+    with atomic_path(final, overwrite=overwrite) as tmp:
+        try:
+            ok = layer.Export(str(tmp))
+        except Tf.ErrorException as err:
+            raise InputError(f"could not write {final}: {' '.join(str(err).split())[:200]}") from None
+        if not ok:
+            raise InputError(f"could not write {final}")
+    return final
+
+
+def author_stage_metadata(stage: Usd.Stage, default_prim: str, *, fps: float | None = None,
+                          start: float | None = None, end: float | None = None) -> None:
+    """cm units, Y up, default prim and (for takes) fps and frame range."""
+    UsdGeom.SetStageMetersPerUnit(stage, METERS_PER_UNIT)
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    prim = stage.GetPrimAtPath("/" + default_prim)
+    if prim:
+        stage.SetDefaultPrim(prim)
+    if fps is not None:
+        stage.SetTimeCodesPerSecond(float(fps))
+        stage.SetFramesPerSecond(float(fps))
+    if start is not None:
+        stage.SetStartTimeCode(float(start))
+    if end is not None:
+        stage.SetEndTimeCode(float(end))
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str | Path):
+    """Exclusive advisory lock on ``folder`` (flock on the directory itself: no lock file is left behind).
+
+    Serializes read-modify-write updates of a small layer (dataset.usda, subject.usda) between processes,
+    e.g. subjects generated in parallel.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - non-POSIX
+        yield
+        return
+    fd = os.open(str(folder), os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock

@@ -1,0 +1,575 @@
+"""Import users' capture data into a liplab dataset, and export take meshes back out.
+
+Every import reads and checks *all* of its input before touching the dataset,
+then writes one take file atomically. Rules for an existing take:
+
+* new take name: a new take is created;
+* existing take, ``add=True``: the data is added to it (data of the same kind
+  that is already there, e.g. the same mesh or camera, needs ``overwrite``);
+* existing take, ``overwrite=True`` without ``add``: the take is replaced by a
+  new one holding only this data;
+* otherwise: InputError, nothing is written.
+
+Per-frame images go to a folder no take references yet (``frames/<cam>/<take>``,
+or ``<take>-2``, ``-3``... when that exists); the take switches to them
+atomically on save and the folder it referenced before is removed only
+afterwards, so an interrupted conversion leaves the previous take and its
+frames intact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from liplab.dataset.take import ASSET_DIRS, Take, mesh_path
+from liplab.dataset.usd import Dataset, natural_key
+from liplab.errors import InputError
+from liplab.io_utils import atomic_path
+from liplab.log import log, progress
+
+DEFAULT_FPS = 30.0
+UNIT_SCALE = {"cm": 1.0, "mm": 0.1, "m": 100.0}
+
+
+@dataclass
+class Summary:
+    """What a conversion wrote (printed by the CLI)."""
+
+    take_path: Path | None = None
+    lines: list[str] = field(default_factory=list)
+
+    def add(self, line: str) -> None:
+        self.lines.append(line)
+
+
+# ---------------------------------------------------------------------- take selection
+def open_dataset(root: str | os.PathLike, *, create: bool = True) -> Dataset:
+    """Open the dataset at ``root``; create it when the folder is missing or empty and ``create``."""
+    root = Path(root)
+    if (root / "dataset.usda").is_file():
+        return Dataset.open(root)
+    if create and (not root.exists() or (root.is_dir() and not any(root.iterdir()))):
+        log(f"creating dataset {root}")
+        return Dataset.create(root)
+    return Dataset.open(root)  # raises a clear InputError
+
+
+def target_take(dataset: str | os.PathLike, subject: str, take: str, *, fps: float | None = None,
+                start: int | None = None, add: bool = False, overwrite: bool = False,
+                create: bool = True) -> tuple[Take | None, Take | None]:
+    """(take to write into, previous take or None) following the module's rules.
+
+    With ``create=False`` only the rules are checked (nothing is written; the first item is the existing
+    take when adding, else None). Otherwise a missing dataset, subject or take is created.
+    """
+    from liplab.dataset._layer import check_file_name
+
+    check_file_name(subject, "subject name")
+    check_file_name(take, "take name")
+    root = Path(dataset)
+    if root.exists() and not (root / "dataset.usda").is_file() and (not root.is_dir() or any(root.iterdir())):
+        Dataset.open(root)  # raises: not a liplab dataset
+    path = root / subject / f"{take}.usdc"
+    previous = None
+    if path.exists():
+        previous = Take.open(path)
+        if add:
+            if fps is not None and abs(previous.fps - fps) > 1e-9:
+                raise InputError(f"take {take} has {previous.fps:g} fps; --fps {fps:g} disagrees")
+            if start is not None and start != previous.start:
+                raise InputError(f"take {take} starts at frame {previous.start}; --start {start} disagrees")
+            return previous, previous
+        if not overwrite:
+            raise InputError(f"take {path} already exists (use --add to add data to it, or --overwrite to "
+                             f"replace the whole take)")
+    if not create:
+        return None, previous
+    ds = open_dataset(root)
+    subj = ds.subject(subject) if subject in ds.subjects() else ds.add_subject(subject)
+    new = subj.create_take(take, fps=DEFAULT_FPS if fps is None else fps, start=0 if start is None else start,
+                           overwrite=True)
+    return new, previous
+
+
+def existing_take(dataset, subject: str, take: str, **rules) -> Take | None:
+    """Check the take rules before reading a (possibly large) input, writing nothing: a refused
+    conversion fails fast and leaves no trace. Returns the take that will be added to, if any."""
+    return target_take(dataset, subject, take, create=False, **rules)[0]
+
+
+def _check_frames(take: Take, frames: int, what: str, replacing: list[str] = ()) -> None:
+    """Frame count of new data against the take's other series (before anything is written)."""
+    from pxr import Sdf
+
+    n = max((c for _, c in take._series(exclude=[Sdf.Path(p) for p in replacing])), default=0)
+    if n and frames != n:
+        raise InputError(f"{what} has {frames} frames but take {take.name} has {n}; frame counts must match")
+
+
+# ---------------------------------------------------------------------- meshes
+def convert_meshes(folder: str | os.PathLike, *, dataset, subject: str, take: str, which: str = "GroundTruth",
+                   fps: float | None = None, start: int | None = None, add: bool = False,
+                   overwrite: bool = False, units: str = "cm", triangulate: bool = True) -> Summary:
+    """A folder of per-frame OBJ/PLY meshes of one topology -> mesh ``which`` of a take."""
+    from liplab.dataset.meshio import read_mesh_sequence
+
+    mesh_path(which)
+    scale = _unit_scale(units)
+    rules = dict(fps=fps, start=start, add=add, overwrite=overwrite)
+    existing = existing_take(dataset, subject, take, **rules)
+    if existing is not None:
+        _refuse_existing_mesh(existing, which, overwrite)
+    points, faces, uv, files = read_mesh_sequence(folder, triangulate=triangulate)
+    if scale != 1.0:
+        points *= np.float32(scale)
+    if existing is not None:
+        _check_frames(existing, len(points), f"{folder}", replacing=_mesh_attrs(which))
+    t, _ = target_take(dataset, subject, take, **rules)
+    t.write_mesh(which, points, faces, uv=uv, overwrite=True)
+    t.save()
+    s = Summary(t.path)
+    s.add(f"wrote {which}: {len(files)} frames x {points.shape[1]} vertices, {len(faces)} triangles "
+          f"from {Path(folder)} into {t.path} ({t.fps:g} fps, frames {t.start}..{t.end})")
+    return s
+
+
+def convert_npz(file: str | os.PathLike, *, dataset, subject: str, take: str, which: str = "GroundTruth",
+                fps: float | None = None, start: int | None = None, add: bool = False,
+                overwrite: bool = False, units: str = "cm") -> Summary:
+    """NPZ with ``points`` (F, V, 3) and ``faces`` (T, 3) (optional ``uv``; for tracker meshes optional
+    ``pose`` (F, 4, 4) and ``weights`` (F, K)) -> mesh ``which`` of a take."""
+    mesh_path(which)
+    scale = _unit_scale(units)
+    rules = dict(fps=fps, start=start, add=add, overwrite=overwrite)
+    existing = existing_take(dataset, subject, take, **rules)
+    if existing is not None:
+        _refuse_existing_mesh(existing, which, overwrite)
+    arrays = load_npz(file, required=("points", "faces"))
+    points = np.asarray(arrays["points"])
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise InputError(f"{file}: 'points' must have shape (frames, V, 3), got {points.shape}")
+    if not np.issubdtype(points.dtype, np.number):
+        raise InputError(f"{file}: 'points' must be numeric")
+    points = points.astype(np.float32) * np.float32(scale)
+    if not np.isfinite(points).all():
+        bad = int(np.flatnonzero(~np.isfinite(points).all(axis=(1, 2)))[0])
+        raise InputError(f"{file}: frame {bad} has NaN or Inf coordinates")
+    from liplab.dataset.take import check_faces
+
+    check_faces(arrays["faces"], points.shape[1], str(file))
+    if existing is not None:
+        _check_frames(existing, len(points), f"{file}", replacing=_mesh_attrs(which))
+    t, _ = target_take(dataset, subject, take, **rules)
+    t.write_mesh(which, points, arrays["faces"], uv=arrays.get("uv"), overwrite=True)
+    s = Summary(t.path)
+    s.add(f"wrote {which}: {points.shape[0]} frames x {points.shape[1]} vertices, {len(arrays['faces'])} "
+          f"triangles from {file} into {t.path}")
+    for key in ("pose", "weights"):
+        if key in arrays:
+            prim = str(mesh_path(which))[len("/Take/"):]
+            t.write_frame_data(prim, key, np.asarray(arrays[key]))
+            s.add(f"wrote {which} {key} {tuple(np.shape(arrays[key]))}")
+    t.save()
+    return s
+
+
+def load_npz(file: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    file = Path(file)
+    if not file.is_file():
+        raise InputError(f"NPZ file not found: {file}")
+    try:
+        with np.load(file, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError) as err:
+        raise InputError(f"{file} is not a readable NPZ file ({' '.join(str(err).split())[:120]})") from None
+    except Exception as err:  # noqa: BLE001 - zipfile.BadZipFile and friends
+        raise InputError(f"{file} is corrupt ({type(err).__name__}: {' '.join(str(err).split())[:120]})") from None
+    missing = [k for k in required if k not in arrays]
+    if missing:
+        raise InputError(f"{file}: missing array(s) {', '.join(missing)} (has: {', '.join(arrays) or 'none'})")
+    return arrays
+
+
+def _mesh_attrs(which: str) -> list[str]:
+    p = str(mesh_path(which))
+    return [f"{p}.points", f"{p}.extent"]
+
+
+def _refuse_existing_mesh(t: Take, which: str, overwrite: bool) -> None:
+    if which in t.meshes() and not overwrite:
+        raise InputError(f"take {t.name} already has a {which} mesh (use --overwrite to replace it)")
+
+
+def _unit_scale(units: str) -> float:
+    if units not in UNIT_SCALE:
+        raise InputError(f"unknown units {units!r}: use cm, mm or m")
+    return UNIT_SCALE[units]
+
+
+# ---------------------------------------------------------------------- images
+def list_images(folder: Path) -> list[Path]:
+    from liplab.dataset.images import IMAGE_SUFFIXES
+
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+             and not p.name.startswith(".")]
+    if not files:
+        raise InputError(f"no image files ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def _fresh_dir(base: Path) -> Path:
+    """``base`` if it does not exist, else the first free ``base-2``, ``base-3``..."""
+    if not base.exists():
+        return base
+    k = 2
+    while base.with_name(f"{base.name}-{k}").exists():
+        k += 1
+    return base.with_name(f"{base.name}-{k}")
+
+
+def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: str, take: str,
+                   kind: str = "frame", fps: float | None = None, start: int | None = None, add: bool = False,
+                   overwrite: bool = False) -> Summary:
+    """A folder of images or a video file -> per-frame ``kind`` assets of ``camera`` in a take.
+
+    Frames are stored as PNG in a fresh folder ``<subject>/frames/<camera>/<take>[-N]``; PNG inputs are
+    copied byte for byte once decoded and checked.
+    """
+    from liplab.dataset._layer import check_identifier
+
+    check_identifier(camera, "camera name")
+    if kind not in ("frame", "frameInpainted"):
+        raise InputError(f"images can be imported as 'frame' or 'frameInpainted', not {kind!r}")
+    source = Path(source)
+    if not source.exists():
+        raise InputError(f"image folder or video not found: {source}")
+    video_fps = None
+    if source.is_file():
+        video_fps = _video_fps(source)
+    rules = dict(fps=fps if fps is not None else (None if add else video_fps), start=start, add=add,
+                 overwrite=overwrite)
+    existing = existing_take(dataset, subject, take, **rules)
+    replacing = [f"/Take/Capture/Cameras/{camera}.liplab:{kind}"]
+    if existing is not None and kind in existing.asset_kinds(camera) and not overwrite:
+        raise InputError(f"take {take} already has {kind} assets for camera {camera} (use --overwrite)")
+    files = list_images(source) if source.is_dir() else None
+    if existing is not None and files is not None:
+        _check_frames(existing, len(files), f"{source} ({len(files)} images)", replacing=replacing)
+    t, previous = target_take(dataset, subject, take, **rules)
+    old_dirs = _asset_dirs(previous) if previous is not None else set()
+    out_dir = _fresh_dir(t.default_asset_dir(camera, kind))
+    created = False
+    try:
+        out_dir.mkdir(parents=True)
+        created = True
+        if files is not None:
+            paths, size = _import_image_folder(files, out_dir)
+        else:
+            paths, size = _import_video(source, out_dir)
+            _check_frames(t, len(paths), f"{source} ({len(paths)} video frames)", replacing=replacing)
+        if t.has_calibration(camera):
+            cam = t.read_camera(camera)
+            if (cam.width, cam.height) != size:
+                raise InputError(f"{source}: images are {size[0]}x{size[1]} but camera {camera} is calibrated "
+                                 f"for {cam.width}x{cam.height}")
+        t.write_assets(camera, kind, paths)
+        t.save()
+    except BaseException:
+        if created:
+            shutil.rmtree(out_dir, ignore_errors=True)  # ours, and never referenced by any take
+        raise
+    removed = _remove_unreferenced(old_dirs, t)
+    s = Summary(t.path)
+    s.add(f"wrote {len(paths)} {size[0]}x{size[1]} frames of camera {camera} to {out_dir} and their paths "
+          f"({kind}) into {t.path}")
+    if removed:
+        s.add(f"removed {len(removed)} folder(s) of frames the take no longer references")
+    return s
+
+
+def _import_image_folder(files: list[Path], out_dir: Path) -> tuple[list[Path], tuple[int, int]]:
+    from liplab.dataset.images import read_image, write_image
+
+    paths, size = [], None
+    for i, f in enumerate(progress(files, desc="import images", unit="image")):
+        img = read_image(f)
+        this = (img.shape[1], img.shape[0])
+        if size is None:
+            size = this
+        elif this != size:
+            raise InputError(f"{f} is {this[0]}x{this[1]} but {files[0].name} is {size[0]}x{size[1]}; "
+                             f"all frames of a camera must have one size")
+        dst = out_dir / f"{i:06d}.png"
+        if f.suffix.lower() == ".png":
+            shutil.copyfile(f, dst)
+        else:
+            write_image(dst, img)
+        paths.append(dst)
+    return paths, size
+
+
+def _video_fps(source: Path) -> float | None:
+    import cv2
+
+    cap = cv2.VideoCapture(str(source))
+    try:
+        if not cap.isOpened():
+            raise InputError(f"video {source} cannot be opened or decoded")
+        fps = cap.get(cv2.CAP_PROP_FPS)
+    finally:
+        cap.release()
+    return float(fps) if fps and np.isfinite(fps) and 0 < fps < 1000 else None
+
+
+def _import_video(source: Path, out_dir: Path) -> tuple[list[Path], tuple[int, int]]:
+    import cv2
+
+    from liplab.dataset.images import write_image
+
+    cap = cv2.VideoCapture(str(source))
+    if not cap.isOpened():
+        raise InputError(f"video {source} cannot be opened or decoded")
+    total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or None
+    paths, size = [], None
+    try:
+        bar = progress(iter(int, 1), desc="decode video", total=total)
+        for _ in bar:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            this = (bgr.shape[1], bgr.shape[0])
+            if size is None:
+                size = this
+            elif this != size:
+                raise InputError(f"{source}: frame {len(paths)} is {this[0]}x{this[1]}, earlier frames {size}")
+            dst = out_dir / f"{len(paths):06d}.png"
+            write_image(dst, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            paths.append(dst)
+    finally:
+        cap.release()
+    if not paths:
+        raise InputError(f"video {source} has no decodable frames")
+    if total and len(paths) < total - 1:
+        raise InputError(f"video {source}: decoding stopped at frame {len(paths)} of {total} (corrupt video?)")
+    return paths, size
+
+
+def _asset_dirs(take: Take) -> set[Path]:
+    """Folders holding the assets a take references."""
+    dirs = set()
+    for cam in take.cameras():
+        for kind in take.asset_kinds(cam):
+            try:
+                dirs.update(p.parent for p in take.assets(cam, kind))
+            except InputError:
+                pass
+    return dirs
+
+
+def _remove_unreferenced(old_dirs: set[Path], take: Take) -> list[Path]:
+    """Remove folders of frames that ``take`` referenced before this conversion and no longer does.
+
+    Only liplab's own per-take folders qualify (``<subject>/<frames|frames_inpainted|contours>/<cam>/<take>``
+    or ``<take>-N``), and only when no other take of the subject references them.
+    """
+    subject_dir = take.path.parent.resolve()
+    candidates = []
+    for d in old_dirs:
+        d = d.resolve()
+        try:
+            rel = d.relative_to(subject_dir)
+        except ValueError:
+            continue
+        parts = rel.parts
+        if (len(parts) == 3 and parts[0] in ASSET_DIRS.values()
+                and (parts[2] == take.name or parts[2].startswith(take.name + "-")) and d.is_dir()):
+            candidates.append(d)
+    if not candidates:
+        return []
+    keep = {p.resolve() for p in _asset_dirs(take)}
+    for other in sorted(subject_dir.glob("*.usdc")):
+        if other.name.startswith(".") or other.resolve() == take.path.resolve():
+            continue
+        try:
+            keep |= {p.resolve() for p in _asset_dirs(Take.open(other))}
+        except InputError:
+            return []  # cannot tell what an unreadable take references: delete nothing
+    removed = []
+    for d in candidates:
+        if d not in keep:
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d)
+    return removed
+
+
+# ---------------------------------------------------------------------- cameras
+def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
+    """Cameras from a JSON or YAML file (OpenCV K, dist, R or rvec, t, width, height per camera).
+
+    Accepted layouts: ``{"cameras": {name: {...}}}``, ``{"cameras": [{"name": ..., ...}]}`` or a top-level
+    ``{name: {...}}``. ``K`` may be given as ``fx, fy, cx, cy``; ``image_size: [w, h]`` instead of
+    width/height; an optional top-level ``units`` (cm, mm, m) scales ``t`` (default: ``units`` argument).
+    """
+    from liplab.camera import PinholeCamera
+
+    file = Path(file)
+    if not file.is_file():
+        raise InputError(f"camera file not found: {file}")
+    text = file.read_text(errors="replace")
+    try:
+        if file.suffix.lower() == ".json":
+            data = json.loads(text)
+        elif file.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            raise InputError(f"{file}: camera files must be .json, .yaml or .yml")
+    except InputError:
+        raise
+    except Exception as err:  # noqa: BLE001 - json/yaml syntax errors
+        raise InputError(f"{file} is not valid {file.suffix[1:].upper()} ({' '.join(str(err).split())[:120]})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{file}: expected a mapping of cameras")
+    units = str(data.get("units", units))
+    scale = _unit_scale(units)
+    entries = data.get("cameras", {k: v for k, v in data.items() if k != "units"})
+    if isinstance(entries, dict):
+        entries = [dict(v, name=v.get("name", k)) if isinstance(v, dict) else {"name": k, "_bad": True}
+                   for k, v in entries.items()]
+    if not isinstance(entries, list) or not entries:
+        raise InputError(f"{file}: no cameras found")
+    cams = []
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict) or e.get("_bad"):
+            raise InputError(f"{file}: camera #{i + 1} is not a mapping of parameters")
+        name = str(e.get("name", f"cam{i}"))
+        where = f"{file}: camera {name}"
+
+        def get(key, shape=None, _e=e, _where=where):
+            if key not in _e:
+                raise InputError(f"{_where}: missing key {key!r}")
+            try:
+                arr = np.asarray(_e[key], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputError(f"{_where}: {key!r} must be numeric") from None
+            if shape is not None:
+                if arr.size != int(np.prod(shape)):
+                    raise InputError(f"{_where}: {key!r} must have {int(np.prod(shape))} values, got {arr.size}")
+                arr = arr.reshape(shape)
+            return arr
+
+        if "K" in e:
+            K = get("K", (3, 3))
+        elif all(k in e for k in ("fx", "fy", "cx", "cy")):
+            K = np.array([[float(e["fx"]), 0, float(e["cx"])], [0, float(e["fy"]), float(e["cy"])], [0, 0, 1]])
+        else:
+            raise InputError(f"{where}: missing key 'K' (or fx, fy, cx, cy)")
+        if "R" in e:
+            R = get("R", (3, 3))
+        elif "rvec" in e:
+            import cv2
+
+            R = cv2.Rodrigues(get("rvec", (3,)))[0]
+        else:
+            raise InputError(f"{where}: missing key 'R' (or 'rvec')")
+        t = get("t", (3,)) * scale
+        if "image_size" in e:
+            width, height = get("image_size", (2,))
+        else:
+            width, height = get("width", (1,))[0], get("height", (1,))[0]
+        if width != int(width) or height != int(height):
+            raise InputError(f"{where}: width and height must be integers")
+        dist = get("dist") if "dist" in e else np.zeros(5)
+        try:
+            cams.append(PinholeCamera(K=K, R=R, t=t, width=int(width), height=int(height), dist=dist.reshape(-1),
+                                      name=name))
+        except InputError as err:
+            raise InputError(f"{file}: {err}") from None
+    names = [c.name for c in cams]
+    if len(set(names)) != len(names):
+        raise InputError(f"{file}: duplicate camera names {names}")
+    return cams
+
+
+def convert_cameras(file: str | os.PathLike, *, dataset, subject: str, take: str, fps: float | None = None,
+                    start: int | None = None, add: bool = False, overwrite: bool = False,
+                    units: str = "cm") -> Summary:
+    """A JSON/YAML camera file -> calibrated cameras of a take."""
+    from liplab.dataset._layer import check_identifier
+
+    rules = dict(fps=fps, start=start, add=add, overwrite=overwrite)
+    existing_take(dataset, subject, take, **rules)
+    cams = read_camera_file(file, units=units)
+    for c in cams:
+        check_identifier(c.name, "camera name")
+    t, previous = target_take(dataset, subject, take, **rules)
+    for c in cams:
+        if t.has_calibration(c.name) and not overwrite:
+            raise InputError(f"take {t.name} already has a calibrated camera {c.name} (use --overwrite)")
+        if c.name in t.cameras() and "frame" in t.asset_kinds(c.name):
+            from liplab.dataset.images import read_image
+
+            first = t.assets(c.name, "frame")[0]
+            if first.is_file():
+                h, w = read_image(first).shape[:2]
+                if (w, h) != (c.width, c.height):
+                    raise InputError(f"{file}: camera {c.name} is {c.width}x{c.height} but its frames are {w}x{h}")
+    for c in cams:
+        t.write_camera(c)
+    t.save()
+    s = Summary(t.path)
+    s.add(f"wrote {len(cams)} camera(s) {', '.join(c.name for c in cams)} from {file} into {t.path}")
+    return s
+
+
+# ---------------------------------------------------------------------- export
+def export_mesh(take: Take, which: str, out: str | os.PathLike, *, fmt: str | None = None,
+                start: int | None = None, stop: int | None = None, overwrite: bool = False) -> Summary:
+    """A take's mesh -> NPZ (``points``, ``faces``, ``uv``, ``fps``, ``start``) or a folder of OBJ/PLY files."""
+    from liplab.dataset.meshio import write_obj, write_ply
+
+    out = Path(out)
+    if fmt is None:
+        fmt = "npz" if out.suffix.lower() == ".npz" else "obj"
+    if fmt not in ("npz", "obj", "ply"):
+        raise InputError(f"unknown export format {fmt!r}: use npz, obj or ply")
+    points = take.read_mesh(which, start, stop)
+    faces = take.read_faces(which)
+    first = 0 if start is None else int(start)
+    s = Summary(out)
+    if fmt == "npz":
+        if out.suffix.lower() != ".npz":
+            raise InputError(f"NPZ export needs a .npz file name, got {out}")
+        if not out.parent.is_dir():
+            raise InputError(f"output folder does not exist: {out.parent}")
+        arrays = {"points": points, "faces": faces, "fps": np.float64(take.fps),
+                  "start": np.int64(take.start + first)}
+        uv = take.read_uv(which)
+        if uv is not None:
+            arrays["uv"] = uv
+        with atomic_path(out, overwrite=overwrite) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+        s.add(f"wrote {which} of take {take.name}: {len(points)} frames x {points.shape[1]} vertices to {out}")
+        return s
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise InputError(f"output folder {out} is not empty (use --overwrite to replace its files)")
+    out.mkdir(parents=True, exist_ok=True)
+    writer = write_obj if fmt == "obj" else write_ply
+    prefix = which.replace("/", "_")
+    for i in progress(range(len(points)), desc=f"write {fmt.upper()}", total=len(points)):
+        frame = first + i
+        writer(out / f"{prefix}_{frame:06d}.{fmt}", points[i], faces,
+               comment=f"liplab take {take.name} {which} frame {frame} (cm)")
+    s.add(f"wrote {which} of take {take.name}: {len(points)} {fmt.upper()} files ({points.shape[1]} vertices) "
+          f"to {out}")
+    return s

@@ -1,0 +1,284 @@
+"""Per-frame mesh files (OBJ, PLY) in and out, and mesh sequences of one topology.
+
+PLY files are read with Open3D. OBJ files are read by a small vectorized
+reader here, because Open3D 0.20 imports OBJ through ASSIMP, which renumbers
+vertices in order of first use by a face and splits them at UV seams: vertex
+ids would no longer match the user's files (landmarks, masks and
+correspondences index vertices). Writers emit float32 coordinates with 9
+significant digits (OBJ) or raw float32 (binary PLY), so export -> import is
+exact.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from liplab.errors import InputError
+from liplab.log import progress, warn
+
+MESH_SUFFIXES = (".obj", ".ply")
+_SLASH_RE = re.compile(rb"/[^\s]*")
+
+
+@dataclass
+class MeshFile:
+    """One mesh read from disk: points (V, 3) float64, faces (T, 3) int32, optional per-corner uv (T, 3, 2),
+    and how many polygons with more than 3 corners were fan-triangulated."""
+
+    points: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray | None = None
+    triangulated: int = 0
+
+
+def natural_key(s: str):
+    """Sort key that orders embedded numbers numerically ("S2" < "S10", "frame9" < "frame10")."""
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", str(s))]
+
+
+def _floats(tokens: list[bytes], path: Path, what: str) -> np.ndarray:
+    try:
+        return np.array(tokens, dtype=np.float64)
+    except ValueError:
+        bad = next((t for t in tokens if not _is_float(t)), b"?")
+        raise InputError(f"{path}: {what} has a non-numeric value {bad[:20]!r} (corrupt OBJ?)") from None
+
+
+def _is_float(tok: bytes) -> bool:
+    try:
+        float(tok)
+        return True
+    except ValueError:
+        return False
+
+
+def read_obj(path: str | os.PathLike, *, with_uv: bool = True, face_memo: dict | None = None) -> MeshFile:
+    """Read a Wavefront OBJ (v / vt / f records; polygons are fan-triangulated), keeping vertex order.
+
+    ``face_memo`` (a dict shared across the frames of a sequence) skips re-parsing face records that are
+    byte-identical to an earlier file's, the common case for a fixed-topology sequence.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise InputError(f"cannot read {path}: {err.strerror}") from None
+    if b"\x00" in data[:4096]:
+        raise InputError(f"{path} is not a text OBJ file (binary data)")
+    lines = data.splitlines()
+    vlines = [line[2:] for line in lines if line[:2] in (b"v ", b"v\t")]
+    if not vlines:
+        raise InputError(f"{path}: no vertices (empty or corrupt OBJ)")
+    counts = [len(line.split()) for line in vlines]
+    c0 = counts[0]
+    if min(counts) < 3:
+        i = counts.index(min(counts))
+        raise InputError(f"{path}: vertex {i + 1} has {counts[i]} coordinates (truncated or corrupt OBJ)")
+    if max(counts) == c0 == min(counts):
+        pts = _floats(b" ".join(vlines).split(), path, "vertex data").reshape(-1, c0)[:, :3]
+    else:  # mixed "v x y z" / "v x y z w" / colours: per-line
+        pts = np.array([_floats(line.split()[:3], path, "vertex data") for line in vlines])
+    nv = len(pts)
+    flines = [line[2:] for line in lines if line[:2] in (b"f ", b"f\t")]
+    if not flines:
+        raise InputError(f"{path}: no faces (point cloud, empty or truncated OBJ)")
+    block = b"\n".join(flines)
+    if face_memo is not None and face_memo.get("nv") == nv and face_memo.get("block") == block:
+        faces, triangulated = face_memo["faces"], face_memo["triangulated"]
+        uv = _obj_uv(lines, flines, face_memo["fcounts"], path) if with_uv else None
+        return MeshFile(points=pts, faces=faces, uv=uv, triangulated=triangulated)
+    stripped = _SLASH_RE.sub(b"", block).split(b"\n")
+    fcounts = np.array([len(line.split()) for line in stripped])
+    if fcounts.min() < 3:
+        i = int(np.argmin(fcounts))
+        raise InputError(f"{path}: face {i + 1} has {fcounts[i]} corners (truncated or corrupt OBJ)")
+    try:
+        flat = np.array(b" ".join(stripped).split(), dtype=np.int64)
+    except ValueError:
+        raise InputError(f"{path}: face records have non-integer indices (corrupt OBJ)") from None
+    if np.any(flat == 0) or np.any(flat > nv) or np.any(flat < -nv):
+        raise InputError(f"{path}: face indices out of range 1..{nv} (truncated or corrupt OBJ)")
+    flat = np.where(flat > 0, flat - 1, nv + flat)  # OBJ is 1-based; negative = relative to the end
+    faces, triangulated = _fan(flat, fcounts)
+    faces = faces.astype(np.int32)
+    if face_memo is not None:
+        face_memo.update(nv=nv, block=block, faces=faces, triangulated=triangulated, fcounts=fcounts)
+    uv = None
+    if with_uv:
+        uv = _obj_uv(lines, flines, fcounts, path)
+    return MeshFile(points=pts, faces=faces, uv=uv, triangulated=triangulated)
+
+
+def _fan(flat: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, int]:
+    """Fan-triangulate polygons given as a flat index list and per-polygon corner counts."""
+    if np.all(counts == 3):
+        return flat.reshape(-1, 3), 0
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    ntri = counts - 2
+    poly = np.repeat(np.arange(len(counts)), ntri)
+    k = np.arange(ntri.sum()) - np.repeat(np.cumsum(ntri) - ntri, ntri)  # 0..n-3 within each polygon
+    s = starts[poly]
+    tri = np.stack([flat[s], flat[s + k + 1], flat[s + k + 2]], axis=1)
+    return tri, int(np.sum(counts > 3))
+
+
+def _obj_uv(lines: list[bytes], flines: list[bytes], fcounts: np.ndarray, path: Path) -> np.ndarray | None:
+    vtl = [line[3:] for line in lines if line[:3] in (b"vt ", b"vt\t")]
+    if not vtl:
+        return None
+    toks = [tok.split(b"/") for line in flines for tok in line.split()]
+    if not all(len(t) >= 2 and t[1] for t in toks):
+        return None  # some corners have no texture coordinate: ignore uv
+    vt = np.array([_floats(line.split()[:2], path, "texture coordinates") for line in vtl])
+    idx = np.array([int(t[1]) for t in toks], dtype=np.int64)
+    n = len(vt)
+    if np.any(idx == 0) or np.any(idx > n) or np.any(idx < -n):
+        raise InputError(f"{path}: texture coordinate indices out of range 1..{n}")
+    idx = np.where(idx > 0, idx - 1, n + idx)
+    tri, _ = _fan(idx, fcounts)
+    return vt[tri].astype(np.float32)
+
+
+def _ply_header(path: Path) -> dict:
+    with open(path, "rb") as f:
+        head = f.read(65536)
+    if not head.startswith(b"ply"):
+        raise InputError(f"{path} is not a PLY file (no 'ply' magic)")
+    end = head.find(b"end_header")
+    if end < 0:
+        raise InputError(f"{path}: PLY header is truncated or corrupt")
+    counts = {}
+    for line in head[:end].decode("latin-1").splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == "element":
+            try:
+                counts[parts[1]] = int(parts[2])
+            except ValueError:
+                raise InputError(f"{path}: corrupt PLY header line {line!r}") from None
+    return counts
+
+
+def read_ply(path: str | os.PathLike) -> MeshFile:
+    """Read a PLY triangle mesh with Open3D (vertex order is kept; polygons come back triangulated)."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"mesh file not found: {path}")
+    declared = _ply_header(path)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(str(path))
+    pts = np.asarray(mesh.vertices)
+    faces = np.asarray(mesh.triangles)
+    nv, nf = declared.get("vertex", 0), declared.get("face", 0)
+    if len(pts) == 0 or len(pts) != nv:
+        raise InputError(f"{path}: could read {len(pts)} of {nv} vertices (truncated or corrupt PLY)")
+    if nf == 0:
+        raise InputError(f"{path}: no faces (point cloud or empty PLY)")
+    if len(faces) < nf:
+        raise InputError(f"{path}: could read {len(faces)} of {nf} faces (truncated or corrupt PLY)")
+    uv = None
+    if mesh.has_triangle_uvs():
+        tuv = np.asarray(mesh.triangle_uvs, dtype=np.float32)
+        if len(tuv) == 3 * len(faces):
+            uv = tuv.reshape(-1, 3, 2)
+    return MeshFile(points=pts, faces=faces.astype(np.int32), uv=uv, triangulated=int(len(faces) > nf))
+
+
+def read_mesh_file(path: str | os.PathLike, *, with_uv: bool = True, face_memo: dict | None = None) -> MeshFile:
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        return read_obj(path, with_uv=with_uv, face_memo=face_memo)
+    if suffix == ".ply":
+        return read_ply(path)
+    raise InputError(f"{path}: unsupported mesh format {suffix!r} (use .obj or .ply)")
+
+
+def list_mesh_files(folder: str | os.PathLike) -> list[Path]:
+    """OBJ or PLY files of ``folder`` in natural order of their names (frame 2 before frame 10)."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise InputError(f"mesh folder not found: {folder}")
+    if not folder.is_dir():
+        raise InputError(f"{folder} is not a folder of mesh files")
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_SUFFIXES
+             and not p.name.startswith(".")]
+    if not files:
+        raise InputError(f"no .obj or .ply files in {folder}")
+    kinds = {p.suffix.lower() for p in files}
+    if len(kinds) > 1:
+        raise InputError(f"{folder} mixes .obj and .ply files; convert one format at a time")
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def read_mesh_sequence(folder: str | os.PathLike, *, triangulate: bool = True
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, list[Path]]:
+    """Read a folder of per-frame meshes of one topology.
+
+    Returns:
+        points (F, V, 3) float32 in file units, faces (T, 3) int32, uv of the first frame or None,
+        and the files in frame order.
+    Raises:
+        InputError naming the file for differing vertex counts or faces, NaN/Inf, corrupt files,
+        and polygons when ``triangulate`` is False.
+    """
+    files = list_mesh_files(folder)
+    memo: dict = {}
+    first = read_mesh_file(files[0], face_memo=memo)
+    if first.triangulated:
+        if not triangulate:
+            raise InputError(f"{files[0]}: {first.triangulated} faces are not triangles "
+                             f"(liplab needs triangle meshes; allow triangulation or triangulate first)")
+        warn(f"{folder}: {first.triangulated} polygons per mesh were fan-triangulated")
+    V = len(first.points)
+    points = np.empty((len(files), V, 3), dtype=np.float32)
+    for i, path in enumerate(progress(files, desc="read meshes", unit="mesh")):
+        m = first if i == 0 else read_mesh_file(path, with_uv=False, face_memo=memo)
+        if len(m.points) != V:
+            raise InputError(f"{path} has {len(m.points)} vertices but {files[0].name} has {V}; "
+                             f"all frames must share one topology")
+        if m.faces is not first.faces and (m.faces.shape != first.faces.shape
+                                           or not np.array_equal(m.faces, first.faces)):
+            raise InputError(f"{path} has different faces than {files[0].name}; all frames must share one topology")
+        if not np.isfinite(m.points).all():
+            raise InputError(f"{path} has NaN or Inf vertex coordinates")
+        points[i] = m.points
+    return points, first.faces, first.uv, files
+
+
+def write_obj(path: str | os.PathLike, points: np.ndarray, faces: np.ndarray, *, comment: str = "",
+              overwrite: bool = True) -> Path:
+    """Write one OBJ (9 significant digits: float32 round-trips exactly), atomically."""
+    from liplab.io_utils import atomic_write_bytes
+
+    buf = io.BytesIO()
+    if comment:
+        buf.write(f"# {comment}\n".encode())
+    np.savetxt(buf, np.asarray(points, dtype=np.float32), fmt="v %.9g %.9g %.9g")
+    np.savetxt(buf, np.asarray(faces, dtype=np.int64) + 1, fmt="f %d %d %d")
+    return atomic_write_bytes(path, buf.getvalue(), overwrite=overwrite)
+
+
+def write_ply(path: str | os.PathLike, points: np.ndarray, faces: np.ndarray, *, comment: str = "",
+              overwrite: bool = True) -> Path:
+    """Write one binary little-endian PLY with float32 vertices and int32 triangles, atomically."""
+    from liplab.io_utils import atomic_write_bytes
+
+    pts = np.ascontiguousarray(points, dtype="<f4")
+    tri = np.empty(len(faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+    tri["n"] = 3
+    tri["idx"] = faces
+    header = ["ply", "format binary_little_endian 1.0"]
+    if comment:
+        header.append(f"comment {comment}")
+    header += [f"element vertex {len(pts)}", "property float x", "property float y", "property float z",
+               f"element face {len(tri)}", "property list uchar int vertex_indices", "end_header"]
+    data = ("\n".join(header) + "\n").encode() + pts.tobytes() + tri.tobytes()
+    return atomic_write_bytes(path, data, overwrite=overwrite)
