@@ -1,0 +1,163 @@
+"""`liplab bench render`: the synthetic world's renderer (issue 4, item 6).
+
+Scene: :func:`liplab.synth.render.demo_mouth_mesh` (a 16 × 16 cm face patch with protruding lips and
+a mouth pit, ~60k triangles), seen at 640 × 480 so that ~70k pixels are covered (a monocular
+tracking view of a face), studio lighting, soft shadows, ambient occlusion, blur and sensor noise.
+
+Reference, timed in the same run: the straightforward renderer one writes first with the same
+Open3D ray caster — every pixel of the frame ray cast, array-of-structs numpy, brute-force soft
+shadows (9 jittered shadow rays per pixel) and per-pixel ambient occlusion (4 random rays per pixel),
+``standard_normal`` noise and a closed-form sRGB curve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from liplab.bench import Row, Section, best_time
+
+NAME = "render"
+HELP = "rasterize + shade a 640x480 frame of a ~60k-triangle mesh vs a brute-force ray-cast renderer"
+
+
+def _setup(quick: bool):
+    from liplab.camera import PinholeCamera
+    from liplab.synth.lighting import lighting_preset
+    from liplab.synth.render import demo_mouth_mesh
+    from liplab.synth.texture import apply_tattoo, skin_lip_albedo, tattoo_pattern
+
+    demo = demo_mouth_mesh(80 if quick else 174)
+    rng = np.random.default_rng(0)
+    alb = skin_lip_albedo(demo.lip_weight, (0.6, 0.42, 0.33), (0.55, 0.24, 0.22), rng)
+    tat = apply_tattoo(alb, tattoo_pattern(demo.lip_weight, rng))
+    cam = PinholeCamera.look_at((0, 3, 45), (0, 0, 5), fx=700, width=640, height=480, name="mono")
+    return demo.mesh, alb, tat, cam, lighting_preset("studio")
+
+
+def reference_render(mesh, albedo_tex, cam, lighting, rng) -> np.ndarray:
+    """Straightforward full-frame ray-cast renderer (the baseline the suite compares against)."""
+    import open3d as o3d
+
+    from liplab.synth.lighting import sh_irradiance
+    from liplab.synth.texture import sample_texture
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.V.astype(np.float32)), o3d.core.Tensor(mesh.F.astype(np.uint32)))
+    o, d = cam.rays()
+    rays = np.concatenate([o, d], axis=-1).reshape(-1, 6).astype(np.float32)
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    t = ans["t_hit"].numpy()
+    hit = np.isfinite(t)
+    fid = ans["primitive_ids"].numpy()[hit].astype(np.int64)
+    b = ans["primitive_uvs"].numpy()[hit]
+    w = np.concatenate([1 - b.sum(1, keepdims=True), b], axis=1)           # (M, 3)
+    tri = mesh.F[fid]
+    fn = np.cross(mesh.V[mesh.F[:, 1]] - mesh.V[mesh.F[:, 0]], mesh.V[mesh.F[:, 2]] - mesh.V[mesh.F[:, 0]])
+    vn = np.zeros_like(mesh.V)
+    for k in range(3):
+        np.add.at(vn, mesh.F[:, k], fn)
+    vn /= np.linalg.norm(vn, axis=1, keepdims=True) + 1e-12
+    n = np.einsum("mk,mkc->mc", w, vn[tri])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    pos = rays[hit, :3] + t[hit, None] * rays[hit, 3:]
+    uv = np.einsum("mk,mkc->mc", w, mesh.uv[tri]) if mesh.uv.ndim == 2 else np.einsum("mk,mkc->mc", w, mesh.uv[fid])
+    M = len(fid)
+    # soft shadows: 9 jittered rays per pixel toward a disk light
+    l = lighting.key_dir
+    jit = rng.normal(size=(M, 9, 3)) * np.tan(lighting.shadow_softness) * 0.5
+    dirs = l + jit
+    dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
+    org = np.repeat((pos + 1e-3 * n)[:, None], 9, axis=1)
+    occ = scene.test_occlusions(o3d.core.Tensor(np.concatenate([org, dirs], -1).reshape(-1, 6).astype(np.float32)),
+                                tnear=1e-3).numpy().reshape(M, 9)
+    vis = 1 - occ.mean(1)
+    # ambient occlusion: 4 random hemisphere rays per pixel
+    r = rng.normal(size=(M, 4, 3))
+    r /= np.linalg.norm(r, axis=2, keepdims=True)
+    r *= np.sign(np.einsum("mkc,mc->mk", r, n))[..., None]
+    org = np.repeat((pos + 1e-3 * n)[:, None], 4, axis=1)
+    aoo = scene.test_occlusions(o3d.core.Tensor(np.concatenate([org, r], -1).reshape(-1, 6).astype(np.float32)),
+                                tnear=1e-3, tfar=lighting.ao_radius).numpy().reshape(M, 4).mean(1)
+    E = np.maximum(sh_irradiance(lighting.sh, n), 0) / np.pi * (1 - lighting.ambient_occlusion_strength * aoo)[:, None]
+    diff = E + np.maximum(n @ l, 0)[:, None] * vis[:, None] * lighting.key_rgb
+    rad = sample_texture(albedo_tex, uv) * diff * lighting.exposure
+    img = np.broadcast_to(lighting.background_rgb, (cam.height * cam.width, 3)).copy()
+    img[hit] = rad
+    img = img.reshape(cam.height, cam.width, 3)
+    img = img + rng.standard_normal(img.shape) * np.sqrt(0.002 * np.clip(img, 0, 1) + 0.004 ** 2)
+    x = np.clip(img, 0, 1)
+    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+    return np.round(s * 255).astype(np.uint8)
+
+
+def run(quick: bool) -> Section:
+    from liplab.synth.render import (_albedo, build_scene, compose, contours_from_labels, light_terms, rasterize,
+                                     render, vertex_ambient_occlusion)
+    from liplab.synth.rig import SENSORS, studio_rig
+
+    mesh, alb, tat, cam, L = _setup(quick)
+    repeat = 2 if quick else 7
+    sensor = SENSORS["studio"]
+
+    def ours():
+        return render(mesh, tat, cam, L, rng=np.random.default_rng(1), **sensor)
+
+    res = ours()
+    t_ours = best_time(ours, repeat=repeat)
+    t_ref = best_time(lambda: reference_render(mesh, tat, cam, L, np.random.default_rng(1)), repeat=max(2, repeat // 2))
+    t_clean = best_time(lambda: render(mesh, tat, cam, L, rng=np.random.default_rng(1), clean_albedo_tex=alb,
+                                       **sensor), repeat=repeat)
+
+    # stage breakdown (build is forced by a one-ray query)
+    import open3d as o3d
+
+    one = o3d.core.Tensor(np.array([[0, 0, 100, 0, 0, -1]], np.float32))
+
+    def build():
+        s = build_scene(mesh)
+        s.cast_rays(one)
+        return s
+
+    t_build = best_time(build, repeat=repeat)
+    scene = build()
+    t_rast = best_time(lambda: rasterize(mesh, cam, scene=scene), repeat=repeat)
+    frags = rasterize(mesh, cam, scene=scene)
+    t_light = best_time(lambda: light_terms(frags, L, rng=np.random.default_rng(0)), repeat=repeat)
+    terms = light_terms(frags, L, rng=np.random.default_rng(0))
+    t_comp = best_time(lambda: compose(frags, _albedo(frags, tat, None), terms, L, rng=np.random.default_rng(0),
+                                       **sensor), repeat=repeat)
+    t_cont = best_time(lambda: contours_from_labels(res.labels), repeat=repeat)
+
+    # one frame seen by the 11 studio cameras, sharing the BVH and the per-vertex AO
+    rig = studio_rig((0.0, 0.0, 5.0), distance=60.0)
+
+    def views():
+        s = build_scene(mesh)
+        vao = vertex_ambient_occlusion(mesh, L, scene=s, rng=np.random.default_rng(0))
+        return [render(mesh, tat, c, L, scene=s, vertex_ao=vao, rng=np.random.default_rng(i), **sensor).image
+                for i, c in enumerate(rig.values())]
+
+    t_views = best_time(views, repeat=max(1, repeat // 3))
+
+    T = len(mesh.F)
+    hits = res.fragments.count
+    sec = Section(NAME, "Renderer (synthetic capture world)")
+    sec.rows += [
+        Row(f"render 640×480, {T:,} tris, {hits:,} px covered (shadows+AO+noise)", t_ours * 1e3, "ms",
+            t_ref * 1e3, "≤ 60 ms", t_ours * 1e3 <= 60),
+        Row("same + clean (un-tattooed) image from the same light and noise", t_clean * 1e3, "ms"),
+        Row("  of which: Open3D BVH build (per frame)", t_build * 1e3, "ms"),
+        Row("  of which: primary rays + fragment attributes", t_rast * 1e3, "ms"),
+        Row("  of which: shadow rays, vertex AO, SH + specular", t_light * 1e3, "ms"),
+        Row("  of which: albedo, blur, noise, sRGB", t_comp * 1e3, "ms"),
+        Row("contours_from_labels (outer + inner)", t_cont * 1e3, "ms"),
+        Row("one frame in all 11 studio views (shared BVH + AO)", t_views * 1e3, "ms"),
+    ]
+    sec.notes += [
+        "Reference: full-frame rays, AoS numpy, 9 shadow rays + 4 AO rays per pixel, same Open3D ray caster.",
+        "The BVH build is single-threaded inside Open3D and cannot be shared between frames (geometry "
+        "changes); between the views of one frame it is shared via `scene=`.",
+        "Timings are best-of-N wall clock on a shared 2-core machine; other jobs running at the same time "
+        "inflate them.",
+    ]
+    return sec

@@ -1,0 +1,116 @@
+"""Emulation of a 68-point facial landmark detector on the monocular camera.
+
+Real detectors (iBUG 300-W convention) place most landmarks on fixed semantic points, with
+noise, a slowly drifting per-landmark bias and frame-to-frame jitter. The inner-lip landmarks
+(60-67) are different: a detector puts them on the *visible* inner lip contour, the occlusion
+boundary between the lips and the mouth interior (or the line where the lips touch), not on fixed
+surface points. When a lip rolls in, that contour moves toward the vermilion border and a
+tracker that treats landmarks 60-67 as fixed surface points is misled: this is one of the
+paper's reasons for the coarse tracker's lip errors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from liplab.synth.labels import INTERIOR_LABELS, LABELS
+
+_UP, _LO, _SKIN = LABELS["upper_lip"], LABELS["lower_lip"], LABELS["skin"]
+
+
+def _inner_point(labels: np.ndarray, x: float, y_start: float, direction: int, own: int) -> float | None:
+    """Walk a pixel column from ``y_start`` (outer contour) toward the mouth until leaving lip/skin.
+
+    Returns the y of the first pixel that is neither skin nor the walking lip (the visible inner
+    contour), or None when the column leaves the image.
+    """
+    H, W = labels.shape
+    col = int(np.clip(round(x), 0, W - 1))
+    y = int(np.clip(round(y_start), 0, H - 1))
+    seen_own = False
+    while 0 <= y < H:
+        lab = labels[y, col]
+        if lab == own:
+            seen_own = True
+        elif lab != _SKIN or seen_own:
+            if lab != _SKIN:
+                return y - 0.5 * direction + 0.5
+        y += direction
+    return None
+
+
+def inner_lip_landmarks(labels: np.ndarray, outer: np.ndarray) -> np.ndarray:
+    """Visible inner-contour landmarks 60-67 (8, 2) from a label map and outer-lip landmarks 48-59.
+
+    Args:
+        labels: (H, W) uint8 label map of the frame (see :data:`LABELS`).
+        outer: (12, 2) pixel positions of landmarks 48-59 (48 right corner ... 54 left corner).
+    """
+    c_r, c_l = outer[0], outer[6]          # 48, 54: mouth corners (image left / right)
+    out = np.empty((8, 2))
+    interior = np.isin(labels, INTERIOR_LABELS)
+    ys, xs = np.nonzero(interior)
+    box_ok = (xs >= min(c_r[0], c_l[0]) - 5) & (xs <= max(c_r[0], c_l[0]) + 5)
+    if box_ok.any():
+        xs_in, ys_in = xs[box_ok], ys[box_ok]
+        i_r, i_l = np.argmin(xs_in), np.argmax(xs_in)
+        out[0] = [xs_in[i_r] - 0.5, ys_in[i_r]]    # 60: inner right corner
+        out[4] = [xs_in[i_l] + 0.5, ys_in[i_l]]    # 64: inner left corner
+    else:
+        out[0] = c_r + 0.12 * (c_l - c_r)
+        out[4] = c_l + 0.12 * (c_r - c_l)
+    # 61, 62, 63 on the upper lip above outer 49/50?, columns at 1/4, 1/2, 3/4 between the inner corners;
+    # 67, 66, 65 on the lower lip in the same columns
+    mid_upper = outer[3]        # 51: top centre
+    mid_lower = outer[9]        # 57: bottom centre
+    for k, frac in zip((1, 2, 3), (0.25, 0.5, 0.75)):
+        x = out[0, 0] + frac * (out[4, 0] - out[0, 0])
+        y_top = mid_upper[1] - 2
+        y_bot = mid_lower[1] + 2
+        yu = _inner_point(labels, x, y_top, +1, _UP)
+        yl = _inner_point(labels, x, y_bot, -1, _LO)
+        if yu is None:
+            yu = 0.5 * (y_top + y_bot)
+        if yl is None:
+            yl = yu
+        out[k] = [x, yu]
+        out[8 - k] = [x, max(yl, yu)]
+    return out
+
+
+class LandmarkDetector:
+    """Noisy 68-point detector emulation with per-landmark drift and jitter (deterministic by rng).
+
+    Args:
+        rng: seeded generator.
+        n_frames: frames of the take (the drift is a smooth random curve over the take).
+        sigma_px: i.i.d. per-frame jitter (pixels); the jaw line gets twice as much.
+        drift_px: amplitude of the slow per-landmark bias.
+        dropout: probability that the detector fails on a frame (all 68 landmarks NaN).
+    """
+
+    def __init__(self, rng: np.random.Generator, n_frames: int, *, sigma_px: float = 0.8, drift_px: float = 1.2,
+                 dropout: float = 0.0):
+        from scipy.ndimage import gaussian_filter1d
+
+        self.rng = rng
+        self.sigma = np.full(68, sigma_px)
+        self.sigma[:17] *= 2.0
+        drift = gaussian_filter1d(rng.normal(0, 1, (n_frames + 40, 68, 2)), sigma=8.0, axis=0)[20:20 + n_frames]
+        drift /= max(np.abs(drift).max(), 1e-9)
+        self.drift = drift * drift_px
+        self.dropout = dropout
+
+    def detect(self, frame: int, fixed_px: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """(68, 2) detected landmarks for one frame.
+
+        Args:
+            fixed_px: (68, 2) projections of the fixed semantic surface points (only 0-59 are used).
+            labels: (H, W) label map of the frame (for the visible inner lip contour).
+        """
+        lm = np.array(fixed_px, dtype=np.float64)
+        lm[60:68] = inner_lip_landmarks(labels, lm[48:60])
+        lm = lm + self.drift[frame] + self.rng.normal(0, 1, (68, 2)) * self.sigma[:, None]
+        if self.dropout > 0 and self.rng.random() < self.dropout:
+            lm[:] = np.nan
+        return lm
