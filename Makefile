@@ -37,5 +37,15 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
+# Blender's bpy wheel needs Python 3.11 and numpy<2: it lives in its own venv, used by the dcc tests.
+BLENDER_VENV := .venv-blender
+test-dcc: $(STAMP)
+	@if [ ! -x $(BLENDER_VENV)/bin/python ] || ! $(BLENDER_VENV)/bin/python -c 'import bpy' >/dev/null 2>&1; then \
+	  echo "liplab: building $(BLENDER_VENV) (Python 3.11 + bpy + numpy<2)"; \
+	  command -v python3.11 >/dev/null || { echo "liplab: python3.11 is needed for Blender's bpy wheel" >&2; exit 1; }; \
+	  python3.11 -m venv $(BLENDER_VENV) && $(BLENDER_VENV)/bin/pip install -q bpy 'numpy<2'; \
+	fi
+	LIPLAB_BLENDER_PYTHON=$(CURDIR)/$(BLENDER_VENV)/bin/python $(BIN)/python -m pytest -q -m dcc
+
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

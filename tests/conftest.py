@@ -23,3 +23,43 @@ def cli(capsys):
         return code, out, err
 
     return _run
+
+
+def _synth_key() -> str:
+    """Content hash of the synthetic world's code and recipe: a cached test dataset is reused only
+    while neither changed."""
+    import hashlib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for p in sorted((root / "liplab" / "synth").glob("*.py")) + sorted((root / "liplab" / "dataset").glob("*.py")) \
+            + [root / "datasets" / "default.toml"]:
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def ensure_quick(subjects: str = "S1,S4,S5"):
+    """Path of a quick-profile dataset of ``subjects`` generated once per code version (cached in the
+    system temp folder, keyed by a hash of liplab/synth, liplab/dataset and the recipe)."""
+    import fcntl
+    import tempfile
+    from pathlib import Path
+
+    from liplab.synth.generate import generate
+
+    base = Path(tempfile.gettempdir()) / "liplab-test-data"
+    base.mkdir(exist_ok=True)
+    out = base / f"quick-{subjects.replace(',', '')}-{_synth_key()}"
+    with open(base / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (out / "dataset.usda").exists():
+            recipe = Path(__file__).resolve().parents[1] / "datasets" / "default.toml"
+            generate(recipe, out, profile="quick", subjects=subjects.split(","), overwrite=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def quick_dataset():
+    """A generated quick dataset (S1, S4, S5); read-only: copy it before writing."""
+    return ensure_quick()

@@ -52,9 +52,25 @@ def _blender_available() -> bool:
     return BLENDER_PY.is_file()
 
 
-@pytest.mark.skipif(not _blender_available(),
-                    reason=f"Blender bpy venv not found at {BLENDER_PY} (python3.11 -m venv .venv-blender && "
-                           f".venv-blender/bin/pip install bpy 'numpy<2')")
+# Shared by every DCC test (tests/test_export_dcc.py too): skip with a clear message without the venv.
+requires_blender = pytest.mark.skipif(
+    not _blender_available(),
+    reason=f"Blender bpy venv not found at {BLENDER_PY} (run `make test-dcc`, or: python3.11 -m venv "
+           f".venv-blender && .venv-blender/bin/pip install bpy 'numpy<2')")
+
+
+def run_in_blender(script: str, *args, tmp_path: Path, timeout: float = 300) -> dict:
+    """Run ``script`` with Blender's Python and ``args``; it must print one line ``LIPLAB_JSON <json>``."""
+    path = tmp_path / "blender_script.py"
+    path.write_text(script)
+    proc = subprocess.run([str(BLENDER_PY), str(path), *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+    line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("LIPLAB_JSON ")), None)
+    assert proc.returncode == 0 and line, proc.stdout[-2000:] + proc.stderr[-2000:]
+    return json.loads(line[len("LIPLAB_JSON "):])
+
+
+@requires_blender
 def test_blender_imports_take(tmp_path):
     ds = Dataset.create(tmp_path / "ds")
     take = ds.add_subject("S1").create_take("T1", fps=25, start=5)
@@ -66,13 +82,7 @@ def test_blender_imports_take(tmp_path):
     cam = PinholeCamera.look_at([5, 10, 60], [0, 0, 0], fx=1000, width=640, height=480, name="mono")
     take.write_camera(cam)
     take.save()
-    script = tmp_path / "import.py"
-    script.write_text(IMPORT_SCRIPT)
-    proc = subprocess.run([str(BLENDER_PY), str(script), str(take.path)], capture_output=True, text=True,
-                          timeout=300)
-    line = next((ln for ln in proc.stdout.splitlines() if ln.startswith("LIPLAB_JSON ")), None)
-    assert proc.returncode == 0 and line, proc.stdout[-2000:] + proc.stderr[-2000:]
-    got = json.loads(line[len("LIPLAB_JSON "):])
+    got = run_in_blender(IMPORT_SCRIPT, take.path, tmp_path=tmp_path)
     assert (got["frame_start"], got["frame_end"]) == (5, 8)
 
     def to_blender(p):  # Y-up centimetres -> Blender's Z-up metres
