@@ -462,10 +462,11 @@ def _lip_line(ident: Identity, ctrl: np.ndarray, u: np.ndarray) -> dict:
     x_line = W * cos
     bow = ident.cupid_bow * (np.exp(-(np.abs(x_line) - 0.55) ** 2 / 0.08) - 0.7 * np.exp(-x_line ** 2 / 0.04))
     h_side = upper * (ident.upper_height + bow) + lower * ident.lower_height
-    thin = 1 - 0.32 * stretch_side - 0.22 * smile_side - 0.30 * press * soft + 0.15 * pucker
+    thin = 1 - 0.32 * stretch_side - 0.22 * smile_side - 0.30 * press * soft + 0.30 * pucker
     h = h_side * thin * (0.08 + 0.92 * taper ** 0.5)   # the commissure keeps a little thickness
     f_side = upper * ident.upper_fullness + lower * ident.lower_fullness
-    f = f_side * np.maximum(1 - 0.70 * press * soft - 0.35 * stretch_side + 0.25 * pucker + 0.15 * puff, 0.12)
+    # a kiss bunches the lips: the pout grows with the lip's own fullness (identity x expression)
+    f = f_side * np.maximum(1 - 0.70 * press * soft - 0.35 * stretch_side + 0.75 * pucker + 0.15 * puff, 0.12)
     f = f * taper ** 0.7
 
     # opening of the lip lines that is not jaw rotation (funnel, speech raisers / depressors)
@@ -485,7 +486,7 @@ def _lip_line(ident: Identity, ctrl: np.ndarray, u: np.ndarray) -> dict:
     # roll angle of the lip cross-section (positive = rolling in)
     roll_in = upper * _c(ctrl, "roll_in_upper") + lower * _c(ctrl, "roll_in_lower")
     roll_out = (upper * _c(ctrl, "roll_out_upper") + lower * _c(ctrl, "roll_out_lower")
-                + 0.40 * pucker * ident.pucker_style ** 2 + 0.65 * funnel
+                + 0.55 * pucker * ident.pucker_style ** 2 + 0.65 * funnel
                 + 0.25 * (upper * _c(ctrl, "protrude_upper") + lower * _c(ctrl, "protrude_lower")))
     roll_out = np.minimum(roll_out, 1.0)
     # an open jaw stretches the lips over the teeth and limits how far they roll

@@ -187,8 +187,10 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
     tattoo = bool(cond.get("tattoo", spec.condition == "studio")) and spec.kind != "reference"
     clean_tex, tattoo_tex = textures
     sensor = SENSORS["phone" if spec.condition == "outdoor" else "studio"]
-    detector = LandmarkDetector(_rng(rec, *spec.seed, 4), n, sigma_px=0.8 if spec.condition == "studio" else 1.6,
-                                drift_px=1.2 if spec.condition == "studio" else 2.5,
+    # A real 68-point detector is off by a few percent of the inter-ocular distance (~210 px here):
+    # ~2 px of frame-to-frame jitter and a slowly drifting per-landmark bias of ~5 px (more outdoors).
+    detector = LandmarkDetector(_rng(rec, *spec.seed, 4), n, sigma_px=2.0 if spec.condition == "studio" else 3.0,
+                                drift_px=5.0 if spec.condition == "studio" else 7.0,
                                 dropout=0.0 if spec.condition == "studio" else 0.02)
     render_rng = _rng(rec, *spec.seed, 5)
     render_cams = list(cams) if (spec.kind == "reference" and rec.sizes["rig_images"]) else [MONO]

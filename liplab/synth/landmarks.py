@@ -48,18 +48,28 @@ def inner_lip_landmarks(labels: np.ndarray, outer: np.ndarray) -> np.ndarray:
     """
     c_r, c_l = outer[0], outer[6]          # 48, 54: mouth corners (image left / right)
     out = np.empty((8, 2))
-    interior = np.isin(labels, INTERIOR_LABELS)
-    ys, xs = np.nonzero(interior)
-    box_ok = (xs >= min(c_r[0], c_l[0]) - 5) & (xs <= max(c_r[0], c_l[0]) + 5)
-    if box_ok.any():
-        xs_in, ys_in = xs[box_ok], ys[box_ok]
-        i_r, i_l = np.argmin(xs_in), np.argmax(xs_in)
-        out[0] = [xs_in[i_r] - 0.5, ys_in[i_r]]    # 60: inner right corner
-        out[4] = [xs_in[i_l] + 0.5, ys_in[i_l]]    # 64: inner left corner
-    else:
+    # the visible inner contour: upper-lip pixels with something other than upper lip or skin below
+    # them, and lower-lip pixels with something other than lower lip or skin above them (the mouth
+    # interior when open, the other lip where the lips touch)
+    H, W = labels.shape
+    x0 = int(max(0, np.floor(min(c_r[0], c_l[0]) - 4)))
+    x1 = int(min(W, np.ceil(max(c_r[0], c_l[0]) + 5)))
+    y0 = int(max(0, np.floor(outer[:, 1].min() - 4)))
+    y1 = int(min(H, np.ceil(outer[:, 1].max() + 5)))
+    box = labels[y0:y1, x0:x1]
+    below = np.vstack([box[1:], np.full((1, box.shape[1]), _SKIN, box.dtype)])
+    above = np.vstack([np.full((1, box.shape[1]), _SKIN, box.dtype), box[:-1]])
+    up_edge = (box == _UP) & (below != _UP) & (below != _SKIN)
+    lo_edge = (box == _LO) & (above != _LO) & (above != _SKIN)
+    ys, xs = np.nonzero(up_edge | lo_edge)
+    if xs.size >= 2 and xs.max() - xs.min() >= 0.25 * abs(c_l[0] - c_r[0]):
+        for k, pick in ((0, xs.min()), (4, xs.max())):       # 60 inner right, 64 inner left corner
+            sel = xs == pick
+            out[k] = [x0 + pick + (0.0 if k == 0 else 1.0), y0 + ys[sel].mean() + 1.0]
+    else:                                   # no visible inner contour (e.g. fully rolled-in lips)
         out[0] = c_r + 0.12 * (c_l - c_r)
         out[4] = c_l + 0.12 * (c_r - c_l)
-    # 61, 62, 63 on the upper lip above outer 49/50?, columns at 1/4, 1/2, 3/4 between the inner corners;
+    # 61, 62, 63 on the upper lip in the columns at 1/4, 1/2, 3/4 between the inner corners;
     # 67, 66, 65 on the lower lip in the same columns
     mid_upper = outer[3]        # 51: top centre
     mid_lower = outer[9]        # 57: bottom centre

@@ -1,0 +1,32 @@
+"""`liplab correct DATASET[/SUBJECT/TAKE] --model M`: apply a trained correction."""
+
+from __future__ import annotations
+
+NAME = "correct"
+HELP = "correct tracked takes with a trained model (writes /Take/Tracker/Corrected/<name>)"
+DESCRIPTION = """Correct takes from monocular inputs only (tracker output and contour maps; the
+ground truth is never read): features -> RBF/affine regression of the correction
+layer -> Poisson reconstruction -> the tracked pose re-applied. Writes the corrected
+mesh, a per-frame out-of-distribution score (distance to the nearest training
+prototype in standardized feature space) and a per-frame 'corrected' flag
+(untracked frames keep the tracker's mesh)."""
+
+
+def add_arguments(p):
+    p.add_argument("target", help="DATASET, DATASET/SUBJECT or DATASET/SUBJECT/TAKE")
+    p.add_argument("--model", required=True, help="model file from `liplab train`")
+    p.add_argument("--name", default=None, help="name of the corrected mesh (default: the model file's stem)")
+    p.add_argument("--subjects", default=None, help="comma-separated subjects or patterns")
+    p.add_argument("--takes", default=None, help="take names or patterns (default: all)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing corrected output of this name")
+
+
+def run(args) -> int:
+    from liplab.correction import correct
+    from liplab.log import log
+
+    for r in correct(args.target, model_path=args.model, subjects=args.subjects, takes=args.takes, name=args.name,
+                     overwrite=args.overwrite):
+        log(f"{r['subject']}/{r['take']}: corrected {r['corrected']}/{r['frames']} frames "
+            f"(mean OOD score {r['ood_mean']:.2f}); wrote {r['path']}")
+    return 0

@@ -1,0 +1,33 @@
+"""`liplab evaluate PROTOCOL --dataset DIR`: the paper's tables on a dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+NAME = "evaluate"
+HELP = "run an evaluation protocol (table1, table2, table3, affine_vs_rbf, hyperparameters, outdoor)"
+DESCRIPTION = """Run an evaluation protocol from evaluation/<name>.toml (or a path to your own TOML)
+on a dataset: trains the regressors it needs (cached under DATASET/models/), corrects the
+test takes, and writes reports/<name>.md and reports/<name>.csv (plus per-frame errors in
+reports/<name>_frames.csv). Use `all` to run every protocol."""
+
+
+def add_arguments(p):
+    p.add_argument("protocol", help="protocol name (evaluation/<name>.toml), a TOML path, or 'all'")
+    p.add_argument("--dataset", required=True, help="dataset folder (tracked, with contours and correspondence)")
+    p.add_argument("--reports", type=Path, default=Path("reports"), help="output folder (default: reports/)")
+    p.add_argument("--retrain", action="store_true", help="retrain models even when a cached model matches")
+
+
+def run(args) -> int:
+    from liplab.dataset import Dataset
+    from liplab.evaluation.experiments import Experiment
+    from liplab.evaluation.protocols import PROTOCOL_DIR, run as run_protocol
+
+    ds = Dataset.open(args.dataset)
+    exp = Experiment(ds, force=args.retrain)
+    names = sorted(p.stem for p in PROTOCOL_DIR.glob("*.toml")) if args.protocol == "all" else [args.protocol]
+    for n in names:
+        path = run_protocol(n, ds, reports=args.reports, exp=exp)
+        print(path)
+    return 0

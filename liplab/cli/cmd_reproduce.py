@@ -1,0 +1,41 @@
+"""`liplab reproduce`: the main job (= `make reproduce`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+NAME = "reproduce"
+HELP = "run the whole job: dataset, front end, correspondence, PS/MS/GR training, every table and figure"
+DESCRIPTION = """Generate the default dataset if absent (datasets/<profile>), then run inpainting,
+contour training and detection, tracking, correspondence, the Contour baseline, the
+training of PS/MS/GR regressors and every evaluation protocol, and write reports/
+(tables as Markdown + CSV, figures as PNG) plus reports/README.md (what each file
+shows, the command that made it, the machine, the wall time per stage).
+
+Finished stages are cached by a content key (parameters, code, upstream results): an
+interrupted run resumes, and a change in code or seed reruns what it affects.
+
+  liplab reproduce                      # default profile (the committed reports/)
+  liplab reproduce --profile quick      # smoke run in about a minute
+  liplab reproduce --dataset my/data    # the same on your converted dataset"""
+
+
+def add_arguments(p):
+    p.add_argument("--profile", default="default", help="size profile of the generated dataset (quick|default|paper)")
+    p.add_argument("--dataset", type=Path, default=None,
+                   help="run on an existing (e.g. converted) dataset instead of generating one")
+    p.add_argument("--reports", type=Path, default=None,
+                   help="output folder (default: reports/ for the default profile, reports/<profile>/ otherwise)")
+    from liplab.parallel import add_arguments as parallel_arguments
+
+    parallel_arguments(p)
+
+
+def run(args) -> int:
+    from liplab.evaluation.reproduce import reproduce
+
+    reports = args.reports or (Path("reports") if args.profile == "default" and args.dataset is None
+                               else Path("reports") / (args.profile if args.dataset is None else args.dataset.name))
+    readme = reproduce(dataset=args.dataset, profile=args.profile, reports=reports, workers=args.workers)
+    print(readme)
+    return 0

@@ -1,0 +1,41 @@
+"""`liplab train DATASET`: learn the lip correction (paper §5)."""
+
+from __future__ import annotations
+
+NAME = "train"
+HELP = "train a correction model (RBF network or affine) from tracked takes with ground truth"
+DESCRIPTION = """Assemble training data from the chosen takes (canonical tracker shapes, resampled
+HQ truth, the 9-scalar correction layer per mouth triangle, and the §5.1 features),
+choose λ (and σ for the RBF network) by leave-clips-out cross-validation, fit, and
+write the model as .npz + JSON metadata.
+
+Examples:
+  liplab train datasets/default --subjects S1,S2,S3,S4 --out models/ms.npz
+  liplab train datasets/default --subjects S1 --regressor affine --features pca --out models/s1_affine.npz"""
+
+
+def add_arguments(p):
+    p.add_argument("dataset", help="dataset folder")
+    p.add_argument("--subjects", default=None, help="comma-separated subjects or patterns (default: all)")
+    p.add_argument("--takes", default="train_*", help="take names or patterns (default: train_*)")
+    p.add_argument("--regressor", choices=("rbf", "affine"), default="rbf")
+    p.add_argument("--features", choices=("pca", "distances", "combined"), default="combined")
+    p.add_argument("--rotation-compensation", action="store_true",
+                   help="measure contour distances in model space with the head rotation undone (beyond the paper)")
+    p.add_argument("--sigma", type=float, nargs="*", default=None, help="RBF width(s) to try (default: a grid)")
+    p.add_argument("--lam", type=float, nargs="*", default=None, help="ridge λ value(s) to try (default: a grid)")
+    p.add_argument("--out", required=True, help="model file to write (.npz)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing model file")
+
+
+def run(args) -> int:
+    from liplab.correction import train
+    from liplab.log import log
+
+    _, info = train(args.dataset, subjects=args.subjects, takes=args.takes, regressor=args.regressor,
+                    feature_set=args.features, rotation_compensation=args.rotation_compensation,
+                    sigma=args.sigma, lam=args.lam, out=args.out, overwrite=args.overwrite)
+    params = ", ".join(f"{k} = {v:g}" for k, v in info["params"].items())
+    log(f"trained {args.regressor} on {info['frames']} frames of {info['takes']} takes, {info['features']} features "
+        f"({params}); wrote {args.out}")
+    return 0

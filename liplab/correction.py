@@ -1,0 +1,584 @@
+"""The correction pipeline: training data (§4.2, §5.1), the correction model (§5.2), applying it.
+
+Per subject (:class:`SubjectContext`): the tracker's identity and neutral ``C_0`` (model space),
+the §4.1 registration of the tracked reference frame onto the HQ reference (an embedding of
+every tracker vertex on the HQ surface and the model→world similarity), and the resampled HQ
+reference ``Ĥ_ref``.
+
+Per take:
+
+* canonical tracked shapes ``C_f`` = the tracked mesh with its estimated pose removed (model space);
+* canonical truth ``Ĥ_f`` = the HQ mesh resampled through the embedding, rigidly aligned to
+  ``Ĥ_ref`` on the stable (skull-attached) vertices, mapped to model space;
+* the correction layer ``y_f`` = 9 scalars per mouth-mask triangle of ``F_Ĥf F_Cf^-1`` (eq. 1);
+* the features ``f`` (:mod:`liplab.features`) from ``C_f`` and the contour maps only.
+
+:class:`CorrectionModel` bundles a feature extractor and a regressor (RBF network or affine),
+trains on ``{(f, y_f)}`` with λ/σ chosen by leave-clips-out cross-validation, and corrects a take
+from monocular inputs only (tracker output and contour maps): features → layer → Poisson
+reconstruction of the canonical mesh → the tracked pose re-applied.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from liplab.errors import InputError
+from liplab.features import (FEATURE_SETS, ContourSamples, ShapePCA, contour_distances, contour_samples,
+                             inter_ocular, rotation_compensated_distances)
+from liplab.log import log, progress, warn
+
+MONO = "mono"
+MODEL_KIND = "liplab-correction"
+
+
+# ------------------------------------------------------------------------------- tracker model
+@dataclass
+class FaceModelArrays:
+    """The tracker's linear model as stored in ``<dataset>/tracker/model.npz`` (model space, any unit)."""
+
+    faces: np.ndarray
+    neutral: np.ndarray
+    identity_basis: np.ndarray
+    blendshapes: np.ndarray
+    landmark_tri: np.ndarray
+    landmark_bary: np.ndarray
+    mouth_vertices: np.ndarray
+    lip_vertices: np.ndarray
+    contour_field: np.ndarray
+    contour_level: float
+
+    @classmethod
+    def load(cls, path: str | Path) -> "FaceModelArrays":
+        from liplab.modelio import load_model
+
+        arrays, meta = load_model(path)
+        missing = [k for k in ("faces", "neutral", "identity_basis", "blendshapes", "landmark_tri", "landmark_bary",
+                               "mouth_vertices", "lip_vertices", "contour_field") if k not in arrays]
+        if missing:
+            raise InputError(f"{path}: tracker model lacks array(s) {', '.join(missing)}")
+        return cls(faces=arrays["faces"].astype(np.int64), neutral=arrays["neutral"].astype(np.float64),
+                   identity_basis=arrays["identity_basis"], blendshapes=arrays["blendshapes"],
+                   landmark_tri=arrays["landmark_tri"], landmark_bary=arrays["landmark_bary"],
+                   mouth_vertices=arrays["mouth_vertices"].astype(bool), lip_vertices=arrays["lip_vertices"].astype(bool),
+                   contour_field=arrays["contour_field"], contour_level=float(meta.get("contour_level", 0.5)))
+
+    def shape(self, alpha, w=None) -> np.ndarray:
+        V = self.neutral + np.tensordot(alpha, self.identity_basis, axes=(-1, 0))
+        return V if w is None else V + np.tensordot(w, self.blendshapes, axes=(-1, 0))
+
+    def landmarks(self, V: np.ndarray) -> np.ndarray:
+        tri = self.faces[self.landmark_tri]
+        return np.einsum("...lkc,lk->...lc", V[..., tri, :], self.landmark_bary)
+
+    @property
+    def face_mask(self) -> np.ndarray:
+        """(T,) bool: mouth-mask triangles (all three vertices in the mouth region) — the correction layer."""
+        return self.mouth_vertices[self.faces].all(axis=1)
+
+    def stable_vertices(self, frac: float = 0.05) -> np.ndarray:
+        """(V,) bool: skull-attached vertices outside the mouth region that no blendshape moves by more
+        than ``frac`` of the largest blendshape motion (used for rigid alignment of the truth)."""
+        motion = np.linalg.norm(self.blendshapes, axis=-1).max(axis=0)
+        return (~self.mouth_vertices) & (motion <= frac * motion.max())
+
+    def topology_hash(self) -> str:
+        h = hashlib.sha256(np.ascontiguousarray(self.faces, dtype=np.int64).tobytes())
+        h.update(str(len(self.neutral)).encode())
+        return h.hexdigest()[:16]
+
+
+def load_face_model(dataset_root: str | Path) -> FaceModelArrays:
+    path = Path(dataset_root) / "tracker" / "model.npz"
+    if not path.exists():
+        raise InputError(f"{dataset_root}: no tracker model at tracker/model.npz")
+    return FaceModelArrays.load(path)
+
+
+# ------------------------------------------------------------------------------ rigid helpers
+def _invert_similarity(M: np.ndarray) -> np.ndarray:
+    """Inverse of (..., 4, 4) similarity transforms."""
+    A = M[..., :3, :3]
+    Ainv = np.linalg.inv(A)
+    out = np.zeros_like(M)
+    out[..., :3, :3] = Ainv
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Ainv, M[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _apply(M: np.ndarray, X: np.ndarray) -> np.ndarray:
+    return X @ np.swapaxes(M[..., :3, :3], -1, -2) + M[..., None, :3, 3]
+
+
+def _kabsch_batch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rigid (F, 4, 4) transforms mapping src (F, N, 3) onto dst (F, N, 3) in least squares."""
+    cs, cd = src.mean(1, keepdims=True), dst.mean(1, keepdims=True)
+    H = np.einsum("fni,fnj->fij", src - cs, dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("fij,fjk->fik", U, Vt)))
+    D = np.tile(np.eye(3), (len(src), 1, 1))
+    D[:, 2, 2] = d
+    R = np.swapaxes(Vt, 1, 2) @ D @ np.swapaxes(U, 1, 2)
+    M = np.tile(np.eye(4), (len(src), 1, 1))
+    M[:, :3, :3] = R
+    M[:, :3, 3] = cd[:, 0] - np.einsum("fij,fj->fi", R, cs[:, 0])
+    return M
+
+
+# ------------------------------------------------------------------------------ subject context
+@dataclass
+class SubjectContext:
+    """What every take of a subject shares (all from monocular tracking + the reference capture)."""
+
+    name: str
+    model: FaceModelArrays
+    alpha: np.ndarray
+    C0: np.ndarray                         # (V, 3) tracker neutral with the subject's identity, model space
+    tri: np.ndarray | None = None          # embedding of tracker vertices on the HQ topology
+    bary: np.ndarray | None = None
+    model_to_world: np.ndarray | None = None   # (4, 4) similarity of the registration (reference frame)
+    H_ref_hat: np.ndarray | None = None    # (V, 3) resampled HQ reference, world
+    hq_faces: np.ndarray | None = None
+    iod_model: float = 1.0
+
+    @property
+    def has_correspondence(self) -> bool:
+        return self.tri is not None
+
+
+def tracker_identity(subject) -> tuple[np.ndarray, float]:
+    """(alpha, scale) written by `liplab track` into the subject's "tracker" array group."""
+    if "tracker" not in subject.array_groups():
+        raise InputError(f"subject {subject.name} has not been tracked yet (run `liplab track` first)")
+    arr = subject.read_arrays("tracker")
+    return np.asarray(arr["alpha"], np.float64), float(np.asarray(arr.get("scale", 1.0)))
+
+
+def load_subject_context(subject, model: FaceModelArrays, *, need_correspondence: bool = True) -> SubjectContext:
+    alpha, _ = tracker_identity(subject)
+    C0 = model.shape(alpha)
+    ctx = SubjectContext(name=subject.name, model=model, alpha=alpha, C0=C0,
+                         iod_model=float(inter_ocular(model.landmarks(C0))))
+    if "correspondence" in subject.array_groups():
+        a = subject.read_arrays("correspondence")
+        ctx.tri, ctx.bary = a["tri"].astype(np.int64), a["bary"].astype(np.float64)
+        ctx.model_to_world = a["model_to_world"]
+        ctx.H_ref_hat = a["H_ref_hat"]
+        ctx.hq_faces = a["hq_faces"].astype(np.int64)
+    elif need_correspondence:
+        raise InputError(f"subject {subject.name} has no tracker↔HQ correspondence (run `liplab correspond` first)")
+    return ctx
+
+
+def correspond_subject(subject, model: FaceModelArrays, *, overwrite: bool = False) -> dict:
+    """§4.1: register the tracked reference frame onto the HQ reference capture; store the embedding.
+
+    Landmarks: the tracker's 68 landmark points on its tracked reference mesh and the 68
+    landmarks of the subject's reference capture (back-projected detections on the HQ mesh).
+    """
+    from liplab.geometry import register, resample
+
+    if "correspondence" in subject.array_groups() and not overwrite:
+        raise InputError(f"subject {subject.name} already has a correspondence (use --overwrite to recompute)")
+    if not subject.has_reference():
+        raise InputError(f"subject {subject.name} has no reference capture: cannot register tracker and HQ meshes")
+    ref = subject.read_reference()
+    if ref.get("landmarks") is None:
+        raise InputError(f"subject {subject.name}: the reference capture has no landmarks")
+    if "reference" not in subject.takes():
+        raise InputError(f"subject {subject.name} has no 'reference' take (tracked reference frame)")
+    take = subject.take("reference")
+    C_ref, poses, tracked = canonical_tracker(take)
+    if not tracked[0]:
+        raise InputError(f"subject {subject.name}: the reference frame is untracked")
+    src = C_ref[0]
+    reg = register(src, model.faces, ref["points"].astype(np.float64), ref["faces"],
+                   model.landmarks(src), ref["landmarks"].astype(np.float64))
+    s, R, t = reg.similarity
+    M = np.eye(4)
+    M[:3, :3] = s * R
+    M[:3, 3] = t
+    hq_faces = ref["faces"].astype(np.int64)
+    H_ref_hat = resample(ref["points"].astype(np.float64), hq_faces, reg.embedding)
+    subject.write_arrays("correspondence", {"tri": reg.embedding.tri.astype(np.int64),
+                                            "bary": reg.embedding.bary.astype(np.float64),
+                                            "model_to_world": M, "H_ref_hat": H_ref_hat, "hq_faces": hq_faces})
+    info = {"landmark_error_cm": float(np.mean(reg.landmark_error)), "distance_cm": float(np.mean(reg.distance)),
+            "dense_constraints": int(reg.n_constraints)}
+    return info
+
+
+# --------------------------------------------------------------------------------- per take
+def canonical_tracker(take) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Canonical tracked shapes (F, V, 3) in model space, poses (F, 4, 4) model→world, tracked (F,) bool."""
+    if "Coarse" not in take.meshes():
+        raise InputError(f"take {take.name} has no tracker output (run `liplab track` first)")
+    C_world = take.read_mesh("Coarse").astype(np.float64)
+    poses = take.read_frame_data("Tracker/Coarse", "pose").astype(np.float64)
+    try:
+        tracked = take.read_frame_data("Tracker/Coarse", "tracked").astype(bool).reshape(-1)
+    except InputError:
+        tracked = np.ones(len(C_world), bool)
+    return _apply(_invert_similarity(poses), C_world), poses, tracked
+
+
+def canonical_truth(take, ctx: SubjectContext) -> np.ndarray:
+    """Ĥ_f in model space (F, V, 3): resampled HQ truth, rigidly aligned to Ĥ_ref on stable vertices."""
+    from liplab.geometry import Embedding, resample
+
+    if "GroundTruth" not in take.meshes():
+        raise InputError(f"take {take.name} has no ground truth (HQ) mesh")
+    H = take.read_mesh("GroundTruth").astype(np.float64)
+    Hh = resample(H, ctx.hq_faces, Embedding(ctx.tri, ctx.bary))
+    stable = ctx.model.stable_vertices()
+    M = _kabsch_batch(Hh[:, stable], np.broadcast_to(ctx.H_ref_hat[stable], Hh[:, stable].shape))
+    aligned = _apply(M, Hh)
+    return _apply(_invert_similarity(ctx.model_to_world), aligned)
+
+
+def truth_world(take, ctx: SubjectContext) -> np.ndarray:
+    """Ĥ_f in world coordinates (F, V, 3): the HQ truth resampled at the tracker vertices."""
+    from liplab.geometry import Embedding, resample
+
+    return resample(take.read_mesh("GroundTruth").astype(np.float64), ctx.hq_faces, Embedding(ctx.tri, ctx.bary))
+
+
+def read_contour_maps(take, cam: str = MONO) -> tuple[np.ndarray, np.ndarray]:
+    """(F, H, W) inner and outer likelihood maps of a take (EXR assets ``contours``)."""
+    from liplab.dataset.exr import read_exr
+
+    if "contours" not in take.asset_kinds(cam):
+        raise InputError(f"take {take.name} has no contour maps (run `liplab contours detect` first)")
+    inner, outer = [], []
+    for p in take.assets(cam, "contours"):
+        ch, _ = read_exr(p)
+        if "inner" not in ch or "outer" not in ch:
+            raise InputError(f"{p}: contour map needs channels 'inner' and 'outer', has {sorted(ch)}")
+        inner.append(ch["inner"])
+        outer.append(ch["outer"])
+    return np.stack(inner), np.stack(outer)
+
+
+# --------------------------------------------------------------------------------- features
+@dataclass
+class FeatureExtractor:
+    """Feature configuration of §5.1 (+ rotation compensation), fitted on the tracker model."""
+
+    feature_set: str = "combined"
+    rotation_compensation: bool = False
+    keep: float = 0.99
+    reach_iod: float = 0.25
+    pca_: ShapePCA | None = None
+    samples_: ContourSamples | None = None
+
+    def __post_init__(self):
+        if self.feature_set not in FEATURE_SETS:
+            raise InputError(f"unknown feature set '{self.feature_set}'; valid: {', '.join(FEATURE_SETS)}")
+
+    def fit(self, model: FaceModelArrays) -> "FeatureExtractor":
+        self.pca_ = ShapePCA.fit(model.blendshapes, model.mouth_vertices, keep=self.keep)
+        self.samples_ = contour_samples(model.neutral, model.faces, model.contour_field, model.contour_level,
+                                        model.mouth_vertices)
+        return self
+
+    @property
+    def n_features(self) -> int:
+        k = self.pca_.n_components
+        return {"pca": k, "distances": 20, "combined": k + 20}[self.feature_set]
+
+    def needs_contours(self) -> bool:
+        return self.feature_set != "pca"
+
+    def transform(self, ctx: SubjectContext, C_canon, poses, camera=None, inner=None, outer=None) -> np.ndarray:
+        """(F, M) features of canonical tracked shapes; contour maps needed unless feature_set == 'pca'."""
+        parts = []
+        if self.feature_set in ("pca", "combined"):
+            parts.append(self.pca_.transform(C_canon, ctx.C0))
+        if self.feature_set in ("distances", "combined"):
+            if inner is None or outer is None or camera is None:
+                raise InputError("contour distance features need the contour maps and the camera")
+            V_world = _apply(poses, C_canon)
+            lm_world = ctx.model.landmarks(V_world)
+            feats, found, search = contour_distances(V_world, camera, outer, inner, self.samples_, lm_world,
+                                                     reach_iod=self.reach_iod)
+            if self.rotation_compensation:
+                feats = rotation_compensated_distances(V_world, poses, camera, self.samples_, search,
+                                                       np.full(len(C_canon), ctx.iod_model))
+            parts.append(feats)
+        return np.concatenate(parts, axis=1)
+
+    def to_arrays(self) -> dict:
+        return {"fx_pca_vertices": self.pca_.vertices, "fx_pca_components": self.pca_.components,
+                "fx_pca_energy": self.pca_.energy, "fx_on": self.samples_.on.toarray(),
+                "fx_out": self.samples_.out.toarray(), "fx_normal": self.samples_.normal}
+
+    def meta(self) -> dict:
+        return {"feature_set": self.feature_set, "rotation_compensation": self.rotation_compensation,
+                "pca_keep": self.keep, "reach_iod": self.reach_iod}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, meta: dict) -> "FeatureExtractor":
+        import scipy.sparse as sp
+
+        fx = cls(feature_set=meta["feature_set"], rotation_compensation=bool(meta["rotation_compensation"]),
+                 keep=float(meta["pca_keep"]), reach_iod=float(meta["reach_iod"]))
+        fx.pca_ = ShapePCA(vertices=arrays["fx_pca_vertices"], components=arrays["fx_pca_components"],
+                           energy=arrays["fx_pca_energy"])
+        fx.samples_ = ContourSamples(on=sp.csr_matrix(arrays["fx_on"]), out=sp.csr_matrix(arrays["fx_out"]),
+                                     normal=arrays["fx_normal"])
+        return fx
+
+
+# ---------------------------------------------------------------------------- training data
+@dataclass
+class TakeData:
+    subject: str
+    take: str
+    X: np.ndarray               # (F, M) features (rows of untracked frames are NaN)
+    Y: np.ndarray | None        # (F, 9 T_mask) correction layer (None without truth)
+    valid: np.ndarray           # (F,) usable frames (tracked, finite features)
+    categories: list[str] = field(default_factory=list)
+
+
+def take_data(take, ctx: SubjectContext, fx: FeatureExtractor, *, with_layer: bool = True,
+              reconstructor=None) -> TakeData:
+    """Features (and the correction layer when the take has a truth) of one take."""
+    C, poses, tracked = canonical_tracker(take)
+    inner = outer = camera = None
+    if fx.needs_contours():
+        inner, outer = read_contour_maps(take)
+        camera = take.read_camera(MONO)
+        if inner.shape[0] != len(C):
+            raise InputError(f"take {take.name}: {inner.shape[0]} contour maps for {len(C)} tracked frames")
+    X = fx.transform(ctx, C, poses, camera, inner, outer)
+    valid = tracked & np.isfinite(X).all(axis=1)
+    X[~valid] = np.nan
+    Y = None
+    if with_layer:
+        H = canonical_truth(take, ctx)
+        from liplab.geometry import correction_layer
+
+        Y = correction_layer(C, H, ctx.model.faces, ctx.model.face_mask).reshape(len(C), -1).astype(np.float32)
+    return TakeData(ctx.name, take.name, X, Y, valid, take.categories() or [""] * len(C))
+
+
+def topology_hash(model: FaceModelArrays) -> str:
+    return model.topology_hash()
+
+
+# -------------------------------------------------------------------------------- the model
+class CorrectionModel:
+    """Feature extractor + regressor (RBF network or affine) predicting the correction layer.
+
+    Parameters follow scikit-learn: hyperparameters in ``__init__``, ``fit(datasets)``, fitted
+    attributes end in ``_``. ``sigmas``/``lambdas`` are the cross-validation grids (leave-clips-out
+    over takes); a single value fixes the hyperparameter.
+    """
+
+    def __init__(self, regressor: str = "rbf", feature_set: str = "combined", *, rotation_compensation: bool = False,
+                 sigmas=None, lambdas=None, prototype_stride: int = 10, n_folds: int | None = 5):
+        if regressor not in ("rbf", "affine"):
+            raise InputError(f"unknown regressor '{regressor}'; use rbf or affine")
+        self.regressor = regressor
+        self.feature_set = feature_set
+        self.rotation_compensation = rotation_compensation
+        self.sigmas = sigmas
+        self.lambdas = lambdas
+        self.prototype_stride = prototype_stride
+        self.n_folds = n_folds
+
+    def make_extractor(self, model: FaceModelArrays) -> FeatureExtractor:
+        return FeatureExtractor(self.feature_set, self.rotation_compensation).fit(model)
+
+    def fit(self, data: list[TakeData], model: FaceModelArrays, fx: FeatureExtractor | None = None) -> "CorrectionModel":
+        from liplab import regress
+
+        self.extractor_ = fx or self.make_extractor(model)
+        X = np.concatenate([d.X for d in data])
+        Y = np.concatenate([d.Y for d in data])
+        groups = np.concatenate([[f"{d.subject}/{d.take}"] * len(d.X) for d in data])
+        ok = np.concatenate([d.valid for d in data])
+        if ok.sum() == 0:
+            raise InputError("empty training set: no tracked frames with finite features")
+        skipped = int((~ok).sum())
+        if skipped:
+            warn(f"training skips {skipped} untracked frame(s)")
+        X, Y, groups = X[ok], Y[ok], groups[ok]
+        sig = regress.DEFAULT_SIGMAS if self.sigmas is None else np.atleast_1d(self.sigmas)
+        lam = regress.DEFAULT_LAMBDAS if self.lambdas is None else np.atleast_1d(self.lambdas)
+        n_groups = len(np.unique(groups))
+        if (len(lam) > 1 or (self.regressor == "rbf" and len(sig) > 1)) and n_groups >= 2:
+            cv = regress.cross_validate_groups(X, Y, groups, sig, lam, model=self.regressor,
+                                               n_folds=min(self.n_folds or n_groups, n_groups),
+                                               prototype_stride=self.prototype_stride)
+            best = regress.best_params(cv)
+            self.cv_ = cv
+        else:
+            best = {"sigma": float(sig[0]), "lam": float(lam[0])}
+            self.cv_ = None
+        if self.regressor == "rbf":
+            self.reg_ = regress.RBFNetwork(sigma=best["sigma"], lam=best["lam"], prototype_stride=self.prototype_stride)
+            self.reg_.fit(X, Y, groups=groups)
+        else:
+            self.reg_ = regress.AffineRegressor(lam=best["lam"])
+            self.reg_.fit(X, Y)
+            # keep every 10th training feature vector for the out-of-distribution score
+            self.ood_prototypes_ = (X[::self.prototype_stride] - self.reg_.mean_) / self.reg_.scale_ \
+                if hasattr(self.reg_, "mean_") else X[::self.prototype_stride]
+        self.params_ = best
+        self.topology_hash_ = model.topology_hash()
+        self.face_mask_ = model.face_mask
+        self.n_train_ = int(len(X))
+        self.train_groups_ = sorted(set(groups.tolist()))
+        return self
+
+    def predict_layer(self, X: np.ndarray) -> np.ndarray:
+        """(F, T_mask, 9) predicted correction layer."""
+        return self.reg_.predict(X).reshape(len(X), -1, 9)
+
+    def ood_score(self, X: np.ndarray) -> np.ndarray:
+        """(F,) distance to the nearest prototype in standardized feature space (RMS per feature)."""
+        if self.regressor == "rbf":
+            return self.reg_.prototype_distance(X)
+        Z = (X - self.reg_.mean_) / self.reg_.scale_ if hasattr(self.reg_, "mean_") else X
+        d2 = ((Z[:, None, :] - self.ood_prototypes_[None]) ** 2).mean(-1)
+        return np.sqrt(d2.min(axis=1))
+
+    # ---------------------------------------------------------------------------- files
+    def save(self, path: str | Path, *, overwrite: bool = False, extra_meta: dict | None = None) -> Path:
+        from liplab.modelio import save_model
+
+        arrays = {**self.extractor_.to_arrays(), **self.reg_.to_arrays(prefix="reg_"), "face_mask": self.face_mask_}
+        if self.regressor == "affine":
+            arrays["ood_prototypes"] = self.ood_prototypes_
+        meta = {"kind": MODEL_KIND, "regressor": self.regressor, **self.extractor_.meta(),
+                "params": self.params_, "topology_hash": self.topology_hash_, "n_train": self.n_train_,
+                "train_groups": self.train_groups_, "prototype_stride": self.prototype_stride,
+                **(extra_meta or {})}
+        return save_model(path, arrays, meta, overwrite=overwrite)
+
+    @classmethod
+    def load(cls, path: str | Path, *, model: FaceModelArrays | None = None, feature_set: str | None = None):
+        from liplab import __version__, regress
+        from liplab.modelio import load_model
+
+        expect = {"kind": MODEL_KIND, "liplab_version": __version__}
+        if model is not None:
+            expect["topology_hash"] = model.topology_hash()
+        if feature_set is not None:
+            expect["feature_set"] = feature_set
+        arrays, meta = load_model(path, expect=expect)
+        self = cls(meta["regressor"], meta["feature_set"], rotation_compensation=meta["rotation_compensation"],
+                   prototype_stride=int(meta["prototype_stride"]))
+        self.extractor_ = FeatureExtractor.from_arrays(arrays, meta)
+        kind = regress.RBFNetwork if meta["regressor"] == "rbf" else regress.AffineRegressor
+        self.reg_ = kind.from_arrays(arrays, prefix="reg_")
+        if meta["regressor"] == "affine":
+            self.ood_prototypes_ = arrays["ood_prototypes"]
+        self.face_mask_ = arrays["face_mask"].astype(bool)
+        self.params_ = meta["params"]
+        self.topology_hash_ = meta["topology_hash"]
+        self.n_train_ = meta["n_train"]
+        self.train_groups_ = meta["train_groups"]
+        self.meta_ = meta
+        return self
+
+
+# ------------------------------------------------------------------------------- correcting
+def make_reconstructor(ctx: SubjectContext, face_mask: np.ndarray):
+    from liplab.geometry import Reconstructor
+
+    return Reconstructor(ctx.C0, ctx.model.faces, face_mask)
+
+
+def correct_take(take, ctx: SubjectContext, cm: CorrectionModel, *, reconstructor=None, batch: int = 64):
+    """Corrected meshes (F, V, 3, world), OOD score (F,), corrected flag (F,) of a take.
+
+    Uses monocular inputs only: tracker output (C_f, pose) and contour maps. Untracked frames keep
+    the tracker's mesh (flag False).
+    """
+    td = take_data(take, ctx, cm.extractor_, with_layer=False)
+    C, poses, _ = canonical_tracker(take)
+    rec = reconstructor or make_reconstructor(ctx, cm.face_mask_)
+    out = C.copy()
+    ood = np.full(len(C), np.nan)
+    idx = np.flatnonzero(td.valid)
+    for s in progress(range(0, len(idx), batch), desc=f"correct {take.name}", total=-(-len(idx) // batch),
+                      unit="batch"):
+        j = idx[s:s + batch]
+        layer = cm.predict_layer(td.X[j])
+        out[j] = rec.reconstruct(C[j], layer)
+        ood[j] = cm.ood_score(td.X[j])
+    return _apply(poses, out), ood, td.valid
+
+
+# ------------------------------------------------------------------------------ stage helpers
+def collect(ds, pairs, fx: FeatureExtractor, model: FaceModelArrays, *, with_layer: bool = True,
+            contexts: dict | None = None) -> list[TakeData]:
+    """TakeData of (subject, take name) pairs, with a progress bar; subject contexts cached in ``contexts``."""
+    contexts = {} if contexts is None else contexts
+    out = []
+    for sub, name in progress(pairs, desc="assemble", total=len(pairs), unit="take"):
+        if sub.name not in contexts:
+            contexts[sub.name] = load_subject_context(sub, model, need_correspondence=with_layer)
+        out.append(take_data(sub.take(name), contexts[sub.name], fx, with_layer=with_layer))
+    return out
+
+
+def train(dataset, *, subjects: str | None, takes: str | None = "train_*", regressor: str = "rbf",
+          feature_set: str = "combined", rotation_compensation: bool = False, sigma=None, lam=None,
+          out: str | Path, overwrite: bool = False) -> tuple[CorrectionModel, dict]:
+    """Train a correction model on the chosen takes and save it (`liplab train`)."""
+    from liplab.dataset.select import select_takes
+
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise InputError(f"{out} already exists (use --overwrite to replace it)")
+    ds, pairs = select_takes(dataset, subjects=subjects, takes=takes, kinds=("train",))
+    model = load_face_model(ds.root)
+    cm = CorrectionModel(regressor, feature_set, rotation_compensation=rotation_compensation,
+                         sigmas=sigma, lambdas=lam)
+    fx = cm.make_extractor(model)
+    data = collect(ds, pairs, fx, model)
+    missing = [f"{d.subject}/{d.take}" for d in data if d.Y is None]
+    if missing:
+        raise InputError(f"takes without ground truth cannot train: {', '.join(missing)}")
+    cm.fit(data, model, fx)
+    cm.save(out, overwrite=overwrite, extra_meta={"dataset": str(ds.root), "takes": [f"{s.name}/{t}" for s, t in pairs]})
+    info = {"frames": cm.n_train_, "takes": len(pairs), "params": cm.params_, "features": fx.n_features}
+    return cm, info
+
+
+def correct(dataset, *, model_path: str | Path, subjects: str | None = None, takes: str | None = None,
+            name: str | None = None, overwrite: bool = False) -> list[dict]:
+    """Correct the chosen takes with a trained model and write ``Corrected/<name>`` (`liplab correct`)."""
+    from liplab.dataset.select import select_takes
+
+    ds, pairs = select_takes(dataset, subjects=subjects, takes=takes)
+    model = load_face_model(ds.root)
+    cm = CorrectionModel.load(model_path, model=model)
+    name = name or Path(model_path).stem.replace("-", "_").replace(".", "_")
+    which = f"Corrected/{name}"
+    results, recs = [], {}
+    for sub, tname in pairs:
+        take = sub.take(tname)
+        if which in take.meshes() and not overwrite:
+            raise InputError(f"take {sub.name}/{tname} already has {which} (use --overwrite to replace it)")
+        ctx = load_subject_context(sub, model, need_correspondence=False)
+        if sub.name not in recs:
+            recs[sub.name] = make_reconstructor(ctx, cm.face_mask_)
+        V, ood, ok = correct_take(take, ctx, cm, reconstructor=recs[sub.name])
+        take.write_mesh(which, V.astype(np.float32), model.faces, overwrite=True)
+        take.write_frame_data(which, "ood", np.nan_to_num(ood, nan=-1.0).astype(np.float32))
+        take.write_frame_data(which, "corrected", ok.astype(np.uint8))
+        take.write_attribute(which, "model", str(Path(model_path).name))
+        take.save()
+        results.append({"subject": sub.name, "take": tname, "frames": len(V), "corrected": int(ok.sum()),
+                        "ood_mean": float(np.nanmean(ood)) if ok.any() else float("nan"), "path": str(take.path)})
+    return results

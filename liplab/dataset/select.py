@@ -1,0 +1,67 @@
+"""Choosing takes from the command line: ``DATASET``, ``DATASET/SUBJECT`` or ``DATASET/SUBJECT/TAKE``,
+narrowed by ``--subjects`` and ``--takes`` (comma-separated names or shell patterns such as ``train_*``)."""
+
+from __future__ import annotations
+
+import fnmatch
+from pathlib import Path
+
+from liplab.errors import InputError
+
+
+def split_target(target: str | Path) -> tuple[Path, str | None, str | None]:
+    """Split ``DATASET[/SUBJECT[/TAKE]]`` (or a path to a take's .usdc) into its parts."""
+    p = Path(target)
+    if p.suffix == ".usdc" and p.is_file():
+        return p.parent.parent, p.parent.name, p.stem
+    for depth in (0, 1, 2):
+        root = p if depth == 0 else p.parents[depth - 1]
+        if (root / "dataset.usda").is_file():
+            rest = p.parts[len(root.parts):]
+            return root, (rest[0] if len(rest) > 0 else None), (rest[1] if len(rest) > 1 else None)
+    raise InputError(f"{target}: not a liplab dataset (no dataset.usda here or up to two folders above)")
+
+
+def _patterns(spec: str | None) -> list[str] | None:
+    if spec is None:
+        return None
+    pats = [s.strip() for s in str(spec).split(",") if s.strip()]
+    return pats or None
+
+
+def select_takes(target: str | Path, *, subjects: str | None = None, takes: str | None = None,
+                 kinds: tuple[str, ...] | None = None):
+    """(dataset, [(subject, take_name), ...]) matching the target and the filters, in natural order.
+
+    ``kinds`` keeps only takes whose ``kind`` attribute (reference/train/test/outdoor, set by the
+    synthetic world; imported takes have none and are kept) is listed. Filters that match nothing
+    raise InputError naming what exists.
+    """
+    from liplab.dataset import Dataset
+
+    root, subj, take = split_target(target)
+    ds = Dataset.open(root)
+    all_subjects = ds.subjects()
+    s_pats = [subj] if subj else _patterns(subjects)
+    chosen_subjects = [s for s in all_subjects if s_pats is None or any(fnmatch.fnmatchcase(s, p) for p in s_pats)]
+    if not chosen_subjects:
+        raise InputError(f"no subject matches {','.join(s_pats)}; the dataset has {', '.join(all_subjects) or 'none'}")
+    t_pats = [take] if take else _patterns(takes)
+    out = []
+    for s in chosen_subjects:
+        sub = ds.subject(s)
+        for t in sub.takes():
+            if t_pats is not None and not any(fnmatch.fnmatchcase(t, p) for p in t_pats):
+                continue
+            if kinds is not None:
+                tk = sub.take(t)
+                try:
+                    kind = tk.read_attribute("", "kind")
+                except InputError:
+                    kind = None
+                if kind is not None and kind not in kinds:
+                    continue
+            out.append((sub, t))
+    if not out:
+        raise InputError(f"no take matches subjects {','.join(s_pats or ['*'])} and takes {','.join(t_pats or ['*'])}")
+    return ds, out

@@ -1,0 +1,1 @@
+"""Evaluation (paper §6): metrics, the Contour baseline, protocols, figures, the main job."""

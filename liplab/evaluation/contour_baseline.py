@@ -1,0 +1,266 @@
+"""The model-based "Contour" baseline of the paper's Table 1 (ARCHITECTURE §8).
+
+The coarse tracker extended with 30 person-specific lip blendshapes and contour alignment terms:
+
+* **Lip blendshapes.** From the subject's HQ training shapes (canonical, resampled in the tracker
+  topology) 30 expressive shapes are chosen by farthest-point sampling on the mouth region
+  (the paper's "30 user-selected" shapes; farthest-point sampling picks the most mutually
+  different ones, starting from the shape farthest from the neutral) and transferred to the
+  tracker's identity by deformation transfer (Sumner & Popović 2004: their deformation gradients
+  relative to the HQ reference, applied to the tracker neutral ``C_0`` through the Poisson
+  reconstruction of :class:`liplab.geometry.Reconstructor`). Each gives a difference blendshape.
+* **Fitting.** Per frame, starting from the base tracker's pose and weights, the 75 generic and the
+  30 personal weights (bounded to [0, 1]) are solved by linearized least squares on the 68 landmarks
+  plus contour terms: the template's outer-contour iso-line points are pulled to the nearest ridge
+  of ``B^O`` along the contour normal; the inner contour is an *occluding* contour, so its model
+  points are re-picked as the current silhouette of the lips (the lip vertices whose normals are
+  most perpendicular to the viewing ray, per angular sector) and pulled to ``B^I``: flip-flop
+  iterations alternate picking and solving.
+
+The pose stays the base tracker's (the baseline improves the lips, not the head pose). It uses
+monocular inputs only, plus the HQ *training* shapes for the personal blendshapes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import lsq_linear
+
+from liplab.correction import (SubjectContext, _apply, _invert_similarity, canonical_tracker, canonical_truth,
+                               read_contour_maps)
+from liplab.errors import InputError
+from liplab.features import contour_samples, search_contours
+from liplab.log import progress
+
+N_LIP_SHAPES = 30
+
+
+def farthest_point_selection(X: np.ndarray, k: int, origin: np.ndarray | None = None) -> np.ndarray:
+    """Indices of k rows of X (n, d) by farthest-point sampling, first the farthest from ``origin``."""
+    n = len(X)
+    if n == 0:
+        raise InputError("no training shapes to select lip blendshapes from")
+    k = min(k, n)
+    o = np.zeros(X.shape[1]) if origin is None else origin
+    d = np.linalg.norm(X - o, axis=1)
+    chosen = [int(np.argmax(d))]
+    dmin = np.linalg.norm(X - X[chosen[0]], axis=1)
+    for _ in range(k - 1):           # k = 30 picks, each vectorized over all shapes
+        j = int(np.argmax(dmin))
+        chosen.append(j)
+        dmin = np.minimum(dmin, np.linalg.norm(X - X[j], axis=1))
+    return np.array(chosen)
+
+
+def personal_blendshapes(ctx: SubjectContext, train_takes: list, *, k: int = N_LIP_SHAPES) -> np.ndarray:
+    """(k, V, 3) lip blendshapes of a subject (model space), from its HQ training shapes."""
+    from liplab.geometry import Reconstructor, correction_layer
+
+    m = ctx.model
+    H = np.concatenate([canonical_truth(t, ctx) for t in train_takes])
+    mouth = m.mouth_vertices
+    # the HQ reference in model space (through the registration), as the expression's origin
+    ref = _apply(_invert_similarity(ctx.model_to_world), ctx.H_ref_hat[None])[0]
+    X = (H[:, mouth] - ref[mouth]).reshape(len(H), -1)
+    idx = farthest_point_selection(X, k)
+    fmask = m.face_mask
+    # deformation transfer: the HQ shape's gradients relative to the HQ reference, applied to C_0
+    layers = correction_layer(np.broadcast_to(ref, H[idx].shape), H[idx], m.faces, fmask)
+    rec = Reconstructor(ctx.C0, m.faces, fmask)
+    X0 = rec.reconstruct(np.broadcast_to(ctx.C0, H[idx].shape).copy(), layers)
+    return X0 - ctx.C0[None]
+
+
+def _projection_jacobian(cam, Xw: np.ndarray) -> np.ndarray:
+    """(N, 2, 3) derivative of pixel coordinates w.r.t. world points (distortion-free pinhole)."""
+    Xc = cam.world_to_camera(Xw)
+    x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+    fx, fy = cam.K[0, 0], cam.K[1, 1]
+    J = np.zeros((len(Xw), 2, 3))
+    J[:, 0, 0] = fx / z
+    J[:, 0, 2] = -fx * x / z ** 2
+    J[:, 1, 1] = fy / z
+    J[:, 1, 2] = -fy * y / z ** 2
+    if abs(cam.K[0, 1]) > 0:
+        J[:, 0, 1] += cam.K[0, 1] / z
+        J[:, 0, 2] += -cam.K[0, 1] * y / z ** 2
+    return J @ cam.R
+
+
+class ContourBaseline:
+    """Per-subject fitter of the extended model (generic + personal blendshapes, contour terms)."""
+
+    def __init__(self, ctx: SubjectContext, lip_shapes: np.ndarray, *, iterations: int = 3,
+                 contour_weight: float = 1.0, inner_weight: float | None = None, prior: float = 1.0,
+                 stay: float = 4.0, temporal: float = 4.0, fix_generic: bool = True,
+                 n_contour: int = 36, sectors: int = 24):
+        m = ctx.model
+        self.ctx, self.m = ctx, m
+        self.B = np.concatenate([m.blendshapes, lip_shapes], axis=0)          # (K, V, 3)
+        self.K = len(self.B)
+        # residuals are in percent of the inter-ocular distance, so the weights below do not depend
+        # on the image resolution; priors: small personal weights, generic weights near the base
+        # tracker's, and all weights near the previous frame's (temporal smoothness)
+        self.iterations, self.cw, self.prior, self.stay, self.temporal = \
+            iterations, contour_weight, prior, stay, temporal
+        self.iw = contour_weight if inner_weight is None else inner_weight
+        self.fix_generic = fix_generic
+        angles = np.linspace(0, 360, n_contour, endpoint=False) + 360 / n_contour / 2
+        self.samples = contour_samples(m.neutral, m.faces, m.contour_field, m.contour_level, m.mouth_vertices,
+                                       angles_deg=angles)
+        # candidate inner-contour vertices: the inner part of the lips (from the mouth opening to 40% of
+        # the way to the outer contour), where the lips' occluding contour lies
+        lipf = m.contour_field[m.lip_vertices]
+        lo = lipf.min()
+        self.inner_cand = np.flatnonzero(m.lip_vertices & (m.contour_field <= lo + 0.4 * (m.contour_level - lo)))
+        c = m.neutral[self.inner_cand]
+        centre = m.neutral[m.lip_vertices].mean(0)
+        _, _, ax = np.linalg.svd(m.neutral[m.lip_vertices] - centre, full_matrices=False)
+        ang = np.degrees(np.arctan2((c - centre) @ ax[1], (c - centre) @ ax[0])) % 360
+        self.sector = np.minimum((ang / 360 * sectors).astype(int), sectors - 1)
+        self.n_sectors = sectors
+
+    def _vertex_normals(self, V):
+        from liplab.geometry import vertex_normals
+
+        return vertex_normals(V, self.m.faces)
+
+    def fit_take(self, take) -> np.ndarray:
+        """(F, V, 3) world meshes of the baseline on a tracked take with contour maps."""
+        cam = take.read_camera("mono")
+        C, poses, tracked = canonical_tracker(take)
+        w_base = take.read_frame_data("Tracker/Coarse", "weights").astype(np.float64)
+        lms = take.read_frame_data("Capture/Cameras/mono", "landmarks").astype(np.float64)
+        inner, outer = read_contour_maps(take)
+        out = _apply(poses, C)
+        prev = None
+        for f in progress(range(len(C)), desc=f"contour baseline {take.name}", total=len(C)):
+            if not tracked[f] or not np.isfinite(lms[f]).all():
+                prev = None
+                continue
+            out[f], prev = self._fit_frame(cam, poses[f], w_base[f], lms[f], inner[f:f + 1], outer[f:f + 1], prev)
+        return out
+
+    def _fit_frame(self, cam, pose, w0, lm, inner, outer, prev=None):
+        m, ctx = self.m, self.ctx
+        x = np.concatenate([w0, np.zeros(self.K - len(w0))]) if prev is None else prev.copy()
+        x_prev = x.copy()
+        unit = 0.01 * np.linalg.norm(lm[36:42].mean(0) - lm[42:48].mean(0))   # 1% of the inter-ocular distance
+        A3 = pose[:3, :3]
+        Bw = self.B @ A3.T                                                # blendshapes in world directions
+        C0w = ctx.C0 @ A3.T + pose[:3, 3]
+        tri = m.faces[m.landmark_tri]
+        for _ in range(self.iterations):
+            Vw = C0w + np.tensordot(x, Bw, 1)
+            rows_A, rows_b = [], []
+            # landmarks
+            Lw = np.einsum("lkc,lk->lc", Vw[tri], m.landmark_bary)
+            JL = _projection_jacobian(cam, Lw)                              # (68, 2, 3)
+            BL = np.einsum("klpc,lp->klc", Bw[:, tri], m.landmark_bary)    # (K, 68, 3)
+            # the inner-lip landmarks (60-67) are left to the occluding-contour term; the jaw line is noisy
+            wl = np.ones(68)
+            wl[60:68] = 0.0
+            wl[:17] = 0.5
+            AL = (np.einsum("lij,klj->lik", JL, BL) * wl[:, None, None]).reshape(-1, self.K) / unit
+            rL = ((lm - cam.project(Lw)) * wl[:, None]).reshape(-1) / unit
+            rows_A.append(AL)
+            rows_b.append(rL + AL @ x)
+            # outer contour: iso-line points pulled to the B^O ridge along the contour normal
+            on, o2 = self.samples.points(Vw)
+            p, q = cam.project(on), cam.project(o2)
+            d = (q - p) / np.maximum(np.linalg.norm(q - p, axis=1, keepdims=True), 1e-9)
+            iod = np.linalg.norm(lm[36:42].mean(0) - lm[42:48].mean(0))
+            a, _, found = search_contours(p[None], d[None], outer, inner, np.array([0.12 * iod]))
+            if found[0].any():
+                W = self.samples.on[np.flatnonzero(found[0])]                       # sparse (n, V)
+                Jo = _projection_jacobian(cam, on[found[0]])
+                Bflat = Bw.transpose(1, 0, 2).reshape(Bw.shape[1], -1)                 # (V, K*3)
+                Bo = (W @ Bflat).reshape(W.shape[0], self.K, 3).transpose(1, 0, 2)
+                Ao = np.einsum("nij,knj->nik", Jo, Bo).reshape(-1, self.K) / unit
+                tgt = p[found[0]] + a[0][found[0], None] * d[found[0]]
+                ro = (tgt - p[found[0]]).reshape(-1) / unit
+                rows_A.append(np.sqrt(self.cw) * Ao)
+                rows_b.append(np.sqrt(self.cw) * (ro + Ao @ x))
+            # inner contour: occluding contour, re-picked from the current shape (flip-flop)
+            N = self._vertex_normals(Vw)
+            cand = self.inner_cand
+            view = Vw[cand] - cam.center
+            view /= np.linalg.norm(view, axis=1, keepdims=True)
+            grazing = np.abs((N[cand] * view).sum(1))
+            pick = []
+            for s in range(self.n_sectors):           # a few dozen sectors, constant work each
+                j = np.flatnonzero(self.sector == s)
+                if j.size:
+                    pick.append(cand[j[np.argmin(grazing[j])]])
+            pick = np.array(pick)
+            pp = cam.project(Vw[pick])
+            centre = cam.project(Vw[m.lip_vertices].mean(0, keepdims=True))[0]
+            din = centre - pp
+            din /= np.maximum(np.linalg.norm(din, axis=1, keepdims=True), 1e-9)
+            # search outward from the mouth centre side: use search_contours with d pointing out of the mouth
+            a_i, _, found_i = search_contours(pp[None], -din[None], inner, inner, np.array([0.08 * iod]))
+            if found_i[0].any():
+                sel = pick[found_i[0]]
+                Ji = _projection_jacobian(cam, Vw[sel])
+                Ai = np.einsum("nij,knj->nik", Ji, Bw[:, sel]).reshape(-1, self.K) / unit
+                ri = (a_i[0][found_i[0], None] * -din[found_i[0]]).reshape(-1) / unit
+                rows_A.append(np.sqrt(self.iw) * Ai)
+                rows_b.append(np.sqrt(self.iw) * (ri + Ai @ x))
+            # priors: small personal weights, generic weights near the base tracker's, temporal smoothness
+            n0 = len(w0)
+            pr = np.zeros((self.K - n0, self.K))
+            pr[:, n0:] = np.eye(self.K - n0) * np.sqrt(self.prior)
+            rows_A.append(pr)
+            rows_b.append(np.zeros(self.K - n0))
+            st = np.zeros((n0, self.K))
+            st[:, :n0] = np.eye(n0) * np.sqrt(self.stay)
+            rows_A.append(st)
+            rows_b.append(np.sqrt(self.stay) * w0)
+            rows_A.append(np.eye(self.K) * np.sqrt(self.temporal))
+            rows_b.append(np.sqrt(self.temporal) * x_prev)
+            A = np.concatenate(rows_A)
+            b = np.concatenate(rows_b)
+            if self.fix_generic:
+                # the generic weights stay the base tracker's: only the personal lip shapes move
+                b = b - A[:, :n0] @ w0
+                A = A[:, n0:]
+                Q, R = np.linalg.qr(A)
+                z = lsq_linear(R, Q.T @ b, bounds=(0.0, 1.0), method="bvls").x
+                x = np.concatenate([w0, z])
+                continue
+            # min |A x - b|^2 = |R x - Q^T b|^2 + const: the bounded solve runs on the K x K factor
+            Q, R = np.linalg.qr(A)
+            x = lsq_linear(R, Q.T @ b, bounds=(0.0, 1.0), method="bvls").x
+        return C0w + np.tensordot(x, Bw, 1), x
+
+
+def run_baseline(dataset, *, subjects: str | None = None, takes: str = "test_*", overwrite: bool = False) -> list[dict]:
+    """`liplab baseline`: fit the Contour baseline on test takes; writes ``Corrected/contour_baseline``."""
+    from liplab.correction import load_face_model, load_subject_context
+    from liplab.dataset.select import select_takes
+
+    ds, pairs = select_takes(dataset, subjects=subjects, takes=takes)
+    model = load_face_model(ds.root)
+    results, fitters = [], {}
+    which = "Corrected/contour_baseline"
+    for sub, name in pairs:
+        tk = sub.take(name)
+        if which in tk.meshes() and not overwrite:
+            raise InputError(f"{sub.name}/{name} already has {which} (use --overwrite)")
+        if sub.name not in fitters:
+            train = [sub.take(t) for t in sub.takes() if t.startswith("train_")]
+            if not train:
+                results.append({"subject": sub.name, "take": name, "skipped": "no training takes (no personal shapes)"})
+                fitters[sub.name] = None
+                continue
+            ctx = load_subject_context(sub, model)
+            fitters[sub.name] = ContourBaseline(ctx, personal_blendshapes(ctx, train))
+        fitter = fitters[sub.name]
+        if fitter is None:
+            continue
+        V = fitter.fit_take(tk)
+        tk.write_mesh(which, V.astype(np.float32), model.faces, overwrite=True)
+        tk.write_attribute(which, "model", "contour_baseline")
+        tk.save()
+        results.append({"subject": sub.name, "take": name, "frames": len(V), "path": str(tk.path)})
+    return results

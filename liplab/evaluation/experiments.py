@@ -1,0 +1,235 @@
+"""The paper's experiments on a dataset: which models to train, which takes to correct, per-frame errors.
+
+Regressor types (paper §6): **PS** person-specific (trained and tested on one subject, disjoint
+takes), **MS** multi-person (trained on the training subjects, tested on any of them), **GR**
+generalization (the test subject left out of training; for subjects never trained on, GR is the
+MS model). Models are cached under ``<dataset>/models/<name>.npz`` with a key of their recipe,
+the dataset's provenance and the code, so a rerun trains only what changed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from liplab.errors import InputError
+from liplab.log import log
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    name: str
+    regressor: str = "rbf"
+    feature_set: str = "combined"
+    subjects: tuple = ()
+    rotation_compensation: bool = False
+
+    def key(self, ds_key: str, code_key: str) -> str:
+        return hashlib.sha256(json.dumps([asdict(self), ds_key, code_key], sort_keys=True).encode()).hexdigest()[:16]
+
+
+def train_subjects(ds) -> list[str]:
+    """Subjects with training takes."""
+    out = []
+    for s in ds.subjects():
+        if any(t.startswith("train_") for t in ds.subject(s).takes()):
+            out.append(s)
+    return out
+
+
+def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, ModelSpec]:
+    """PS per training subject, MS on all training subjects, GR leaving each one out."""
+    subs = train_subjects(ds)
+    if not subs:
+        raise InputError(f"{ds.root}: no subject has training takes (train_*)")
+    specs = {"ms": ModelSpec(f"ms_{regressor}_{feature_set}", regressor, feature_set, tuple(subs))}
+    for s in subs:
+        specs[f"ps:{s}"] = ModelSpec(f"ps_{s}_{regressor}_{feature_set}", regressor, feature_set, (s,))
+        others = tuple(x for x in subs if x != s)
+        if others:
+            specs[f"gr:{s}"] = ModelSpec(f"gr_no{s}_{regressor}_{feature_set}", regressor, feature_set, others)
+    return specs
+
+
+def code_key(*modules: str) -> str:
+    """Content hash of liplab source files (package-relative paths or folders)."""
+    import liplab
+
+    base = Path(liplab.__file__).parent
+    h = hashlib.sha256()
+    for m in modules:
+        p = base / m
+        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
+        for f in files:
+            h.update(str(f.relative_to(base)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+MODEL_CODE = ("features.py", "regress.py", "correction.py", "geometry", "modelio.py")
+
+
+def dataset_key(ds) -> str:
+    prov = ds.provenance or {}
+    return hashlib.sha256(json.dumps({k: prov.get(k) for k in ("recipe", "profile", "seed", "frames", "liplab_version")},
+                                     sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class Experiment:
+    """Trains (or reuses) models and corrects test takes on one dataset, with cached per-take features."""
+
+    def __init__(self, ds, *, models_dir: Path | None = None, force: bool = False):
+        from liplab.correction import load_face_model
+
+        self.ds = ds
+        self.model = load_face_model(ds.root)
+        self.models_dir = Path(models_dir or ds.root / "models")
+        self.models_dir.mkdir(exist_ok=True)
+        self.force = force
+        self.contexts: dict = {}
+        self._train_data: dict = {}
+        self._test_data: dict = {}
+        self._models: dict = {}
+        self._recs: dict = {}
+        self.ds_key = dataset_key(ds)
+        self.code_key = code_key(*MODEL_CODE)
+
+    # ------------------------------------------------------------------ data
+    def _extractor(self, feature_set: str, rotation_compensation: bool):
+        from liplab.correction import FeatureExtractor
+
+        return FeatureExtractor(feature_set, rotation_compensation).fit(self.model)
+
+    def train_data(self, subject: str, feature_set: str, rc: bool = False):
+        key = (subject, feature_set, rc)
+        if key not in self._train_data:
+            from liplab.correction import collect
+
+            sub = self.ds.subject(subject)
+            pairs = [(sub, t) for t in sub.takes() if t.startswith("train_")]
+            self._train_data[key] = collect(self.ds, pairs, self._extractor(feature_set, rc), self.model,
+                                            contexts=self.contexts)
+        return self._train_data[key]
+
+    def test_data(self, subject: str, take: str, feature_set: str, rc: bool = False, *, with_layer: bool = True):
+        key = (subject, take, feature_set, rc)
+        if key not in self._test_data:
+            from liplab.correction import collect
+
+            sub = self.ds.subject(subject)
+            self._test_data[key] = collect(self.ds, [(sub, take)], self._extractor(feature_set, rc), self.model,
+                                           with_layer=with_layer and "GroundTruth" in sub.take(take).meshes(),
+                                           contexts=self.contexts)[0]
+        return self._test_data[key]
+
+    # ---------------------------------------------------------------- models
+    def get_model(self, spec: ModelSpec):
+        from liplab.correction import CorrectionModel
+        from liplab.modelio import load_model
+
+        if spec.name in self._models:
+            return self._models[spec.name]
+        path = self.models_dir / f"{spec.name}.npz"
+        key = spec.key(self.ds_key, self.code_key)
+        if path.exists() and not self.force:
+            try:
+                _, meta = load_model(path)
+                if meta.get("cache_key") == key:
+                    cm = CorrectionModel.load(path, model=self.model)
+                    self._models[spec.name] = cm
+                    return cm
+            except InputError:
+                pass
+        data = [d for s in spec.subjects for d in self.train_data(s, spec.feature_set, spec.rotation_compensation)]
+        cm = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation)
+        cm.fit(data, self.model, self._extractor(spec.feature_set, spec.rotation_compensation))
+        cm.save(path, overwrite=True, extra_meta={"cache_key": key, "spec": asdict(spec), "dataset": str(self.ds.root)})
+        if cm.cv_ is not None:
+            cm.cv_.to_csv(self.models_dir / f"{spec.name}_cv.csv", index=False)
+        log(f"trained {spec.name} on {cm.n_train_} frames ({', '.join(f'{k} = {v:g}' for k, v in cm.params_.items())})"
+            f"; wrote {path}")
+        self._models[spec.name] = cm
+        return cm
+
+    def cv_table(self, spec: ModelSpec) -> pd.DataFrame | None:
+        p = self.models_dir / f"{spec.name}_cv.csv"
+        self.get_model(spec)
+        return pd.read_csv(p) if p.exists() else None
+
+    # --------------------------------------------------------------- correct
+    def corrected(self, spec: ModelSpec, subject: str, take: str, *, write: bool = False) -> np.ndarray:
+        """Corrected world meshes (F, V, 3) of a test take (untracked frames keep the tracker's mesh)."""
+        from liplab.correction import _apply, canonical_tracker, make_reconstructor
+
+        cm = self.get_model(spec)
+        td = self.test_data(subject, take, spec.feature_set, spec.rotation_compensation)
+        tk = self.ds.subject(subject).take(take)
+        C, poses, _ = canonical_tracker(tk)
+        ctx = self.contexts[subject]
+        rk = (subject, spec.name)
+        if rk not in self._recs:
+            self._recs[rk] = make_reconstructor(ctx, cm.face_mask_)
+        out = C.copy()
+        idx = np.flatnonzero(td.valid)
+        if idx.size:
+            out[idx] = self._recs[rk].reconstruct(C[idx], cm.predict_layer(td.X[idx]))
+        V = _apply(poses, out)
+        if write:
+            which = f"Corrected/{spec.name}"
+            tk.write_mesh(which, V.astype(np.float32), self.model.faces, overwrite=True)
+            ood = np.full(len(V), -1.0)
+            if idx.size:
+                ood[idx] = cm.ood_score(td.X[idx])
+            tk.write_frame_data(which, "ood", ood.astype(np.float32))
+            tk.write_frame_data(which, "corrected", td.valid.astype(np.uint8))
+            tk.write_attribute(which, "model", spec.name)
+            tk.save()
+        return V
+
+
+def test_takes(ds, subjects, pattern: str = "test_*") -> list[tuple[str, str]]:
+    import fnmatch
+
+    out = []
+    for s in subjects:
+        if s not in ds.subjects():
+            raise InputError(f"the dataset has no subject {s}; it has {', '.join(ds.subjects())}")
+        for t in ds.subject(s).takes():
+            if fnmatch.fnmatchcase(t, pattern):
+                out.append((s, t))
+    return out
+
+
+def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.ndarray], *,
+                 surface: bool = False) -> pd.DataFrame:
+    """Per-frame lip-region errors (cm) of several methods' world meshes on one take."""
+    from liplab.correction import truth_world
+    from liplab.evaluation.metrics import lip_error, surface_error
+
+    tk = exp.ds.subject(subject).take(take)
+    ctx = exp.contexts.get(subject)
+    if ctx is None:
+        from liplab.correction import load_subject_context
+
+        ctx = exp.contexts[subject] = load_subject_context(exp.ds.subject(subject), exp.model)
+    Hh = truth_world(tk, ctx)
+    m = exp.model
+    cats = tk.categories() or ["?"] * len(Hh)
+    try:
+        tracked = tk.read_frame_data("Tracker/Coarse", "tracked").astype(bool).reshape(-1)
+    except InputError:
+        tracked = np.ones(len(Hh), bool)
+    rows = []
+    H = tk.read_mesh("GroundTruth").astype(np.float64) if surface else None
+    for method, V in meshes.items():
+        e = lip_error(V, Hh, m.mouth_vertices, m.lip_vertices)
+        es = surface_error(V, H, ctx.hq_faces, m.mouth_vertices, m.lip_vertices) if surface else np.full(len(V), np.nan)
+        for f in range(len(V)):
+            rows.append({"subject": subject, "take": take, "frame": f, "category": cats[f], "tracked": bool(tracked[f]),
+                         "method": method, "error_cm": float(e[f]), "surface_error_cm": float(es[f])})
+    return pd.DataFrame(rows)

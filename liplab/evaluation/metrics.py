@@ -1,0 +1,109 @@
+"""Lip-region error metrics in cm (paper §6), with bootstrap intervals and a temporal jitter measure.
+
+(a) :func:`vertex_error`: per-vertex distance to the resampled truth Ĥ_f (tracker topology) after a
+    per-frame rigid alignment on the mouth-region mask (so a global depth or pose error of the
+    monocular tracker does not count, only the shape of the mouth);
+(b) :func:`surface_error`: distance of the lip vertices to the raw HQ surface H_f after a rigid
+    ICP alignment of the mouth region to that surface: independent of any correspondence.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame rigid (R (F,3,3), t (F,3)) minimizing |R src + t - dst|² for (F, N, 3) arrays."""
+    cs, cd = src.mean(1, keepdims=True), dst.mean(1, keepdims=True)
+    H = np.einsum("fni,fnj->fij", src - cs, dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.tile(np.eye(3), (len(src), 1, 1))
+    D[:, 2, 2] = np.sign(np.linalg.det(np.swapaxes(Vt, 1, 2) @ np.swapaxes(U, 1, 2)))
+    R = np.swapaxes(Vt, 1, 2) @ D @ np.swapaxes(U, 1, 2)
+    t = cd[:, 0] - np.einsum("fij,fj->fi", R, cs[:, 0])
+    return R, t
+
+
+def align(C: np.ndarray, H: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """C (F, V, 3) rigidly aligned per frame onto H (F, V, 3) using the vertices in ``mask``."""
+    R, t = kabsch(C[:, mask], H[:, mask])
+    return np.einsum("fij,fvj->fvi", R, C) + t[:, None]
+
+
+def vertex_error(C: np.ndarray, H_hat: np.ndarray, mouth: np.ndarray) -> np.ndarray:
+    """(F, V) per-vertex distance (cm) after per-frame rigid alignment on the mouth mask."""
+    return np.linalg.norm(align(np.asarray(C, float), np.asarray(H_hat, float), mouth) - H_hat, axis=-1)
+
+
+def lip_error(C: np.ndarray, H_hat: np.ndarray, mouth: np.ndarray, lip: np.ndarray) -> np.ndarray:
+    """(F,) mean lip-region error (cm), metric (a)."""
+    return vertex_error(C, H_hat, mouth)[:, lip].mean(axis=1)
+
+
+def surface_error(C: np.ndarray, H: np.ndarray, H_faces: np.ndarray, mouth: np.ndarray, lip: np.ndarray,
+                  *, iterations: int = 8) -> np.ndarray:
+    """(F,) mean distance (cm) of lip vertices to the HQ surface after rigid ICP on the mouth region."""
+    import open3d as o3d
+
+    out = np.empty(len(C))
+    for f in range(len(C)):      # one ray-casting scene per HQ frame (evaluation only)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(H[f].astype(np.float32)), o3d.core.Tensor(H_faces.astype(np.uint32)))
+        X = C[f].astype(np.float64)
+        for _ in range(iterations):
+            q = scene.compute_closest_points(o3d.core.Tensor(X[mouth].astype(np.float32)))["points"].numpy()
+            R, t = kabsch(X[mouth][None], q[None].astype(np.float64))
+            X = X @ R[0].T + t[0]
+        d = scene.compute_distance(o3d.core.Tensor(X[lip].astype(np.float32))).numpy()
+        out[f] = float(d.mean())
+    return out
+
+
+def jitter(X: np.ndarray, mask: np.ndarray) -> float:
+    """Mean frame-to-frame acceleration |x_{f+1} - 2 x_f + x_{f-1}| (cm/frame²) of the masked vertices."""
+    if len(X) < 3:
+        return float("nan")
+    acc = X[2:, mask] - 2 * X[1:-1, mask] + X[:-2, mask]
+    return float(np.linalg.norm(acc, axis=-1).mean())
+
+
+def bootstrap_ci(values: np.ndarray, *, n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean (seeded)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = v[rng.integers(0, v.size, (n_boot, v.size))].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return float(lo), float(hi)
+
+
+def paired_bootstrap(a: np.ndarray, b: np.ndarray, *, n_boot: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of a - b over the same frames with its 95% bootstrap interval, and P(mean(a - b) >= 0)."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    d = d[np.isfinite(d)]
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, (n_boot, d.size))].mean(axis=1)
+    lo, hi = np.quantile(means, [0.025, 0.975])
+    return float(lo), float(hi), float((means >= 0).mean())
+
+
+def summarize(errors: dict[str, np.ndarray], categories: list[str] | np.ndarray | None = None, *,
+              seed: int = 0) -> pd.DataFrame:
+    """Table of mean ± std and 95% bootstrap CI per method (columns) and category (rows; 'all' first)."""
+    rows = []
+    cats = np.asarray(categories) if categories is not None else None
+    groups = ["all"] + (sorted(set(cats.tolist())) if cats is not None else [])
+    for g in groups:
+        for method, e in errors.items():
+            e = np.asarray(e, float)
+            sel = np.ones(len(e), bool) if g == "all" else (cats == g)
+            v = e[sel & np.isfinite(e)]
+            if v.size == 0:
+                continue
+            lo, hi = bootstrap_ci(v, seed=seed)
+            rows.append({"category": g, "method": method, "frames": int(v.size), "mean_cm": float(v.mean()),
+                         "std_cm": float(v.std()), "ci_lo_cm": lo, "ci_hi_cm": hi})
+    return pd.DataFrame(rows)

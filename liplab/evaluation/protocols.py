@@ -1,0 +1,396 @@
+"""Evaluation protocols (``evaluation/*.toml``), run by ``liplab evaluate PROTOCOL --dataset DIR``.
+
+Each protocol writes ``reports/<name>.md`` (tables rendered from the CSV, the command that made
+them, the paper's published numbers beside ours where the paper has them) and ``reports/<name>.csv``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from liplab.errors import InputError
+from liplab.evaluation.experiments import Experiment, ModelSpec, frame_errors, standard_specs, test_takes
+from liplab.evaluation.metrics import bootstrap_ci, paired_bootstrap
+from liplab.io_utils import atomic_write_text
+from liplab.log import log
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+PROTOCOL_DIR = Path(__file__).resolve().parents[2] / "evaluation"
+KNOWN_KEYS = {"protocol", "title", "description", "test_subjects", "test_takes", "regressor", "features", "methods",
+              "paper", "paper_note", "sigmas", "lambdas", "outdoor_subjects", "unseen_subjects", "feature_sets",
+              "regressors"}
+METHOD_LABELS = {"base": "Base (tracker)", "contour": "Contour (model-based)", "ps": "Ours (PS)",
+                 "ms": "Ours (MS)", "gr": "Ours (GR)"}
+
+
+def load_protocol(name_or_path: str) -> dict:
+    p = Path(name_or_path)
+    if not p.suffix:
+        p = PROTOCOL_DIR / f"{name_or_path}.toml"
+    if not p.is_file():
+        avail = ", ".join(sorted(x.stem for x in PROTOCOL_DIR.glob("*.toml")))
+        raise InputError(f"protocol {name_or_path} not found; available: {avail}")
+    try:
+        proto = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise InputError(f"{p}: not valid TOML ({err})") from None
+    unknown = sorted(set(proto) - KNOWN_KEYS)
+    if unknown:
+        raise InputError(f"{p}: unknown key(s) {', '.join(unknown)}")
+    if proto.get("protocol") not in RUNNERS:
+        raise InputError(f"{p}: protocol = {proto.get('protocol')!r} is not one of {', '.join(RUNNERS)}")
+    proto.setdefault("title", proto["protocol"])
+    proto["_path"] = str(p)
+    return proto
+
+
+def _check_subjects(ds, subjects, what):
+    missing = [s for s in subjects if s not in ds.subjects()]
+    if missing:
+        raise InputError(f"protocol names {what} {', '.join(missing)} that the dataset lacks "
+                         f"(it has {', '.join(ds.subjects())})")
+
+
+def _fmt(m, s=None):
+    return f"{m:.3f}" if s is None else f"{m:.3f} ± {s:.3f}"
+
+
+def _md_table(df: pd.DataFrame) -> str:
+    cols = list(df.columns)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    for _, r in df.iterrows():
+        lines.append("| " + " | ".join(str(r[c]) for c in cols) + " |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------- method meshes
+def method_meshes(exp: Experiment, subject: str, take: str, methods: list[str], specs: dict, *,
+                  write: bool = True) -> dict[str, np.ndarray]:
+    """World meshes of each method on one test take (base = tracker, contour = model-based baseline)."""
+    tk = exp.ds.subject(subject).take(take)
+    out = {}
+    for m in methods:
+        if m == "base":
+            out[m] = tk.read_mesh("Coarse").astype(np.float64)
+        elif m == "contour":
+            if "Corrected/contour_baseline" in tk.meshes():
+                out[m] = tk.read_mesh("Corrected/contour_baseline").astype(np.float64)
+        elif m == "ps":
+            if f"ps:{subject}" in specs:
+                out[m] = exp.corrected(specs[f"ps:{subject}"], subject, take, write=write)
+        elif m == "ms":
+            out[m] = exp.corrected(specs["ms"], subject, take, write=write)
+        elif m == "gr":
+            spec = specs.get(f"gr:{subject}", specs["ms"] if subject not in specs["ms"].subjects else None)
+            if spec is not None:
+                out[m] = exp.corrected(spec, subject, take, write=write)
+        else:
+            raise InputError(f"unknown method {m!r}; use base, contour, ps, ms, gr")
+    return out
+
+
+def collect_errors(exp, pairs, methods, specs, *, surface=True) -> pd.DataFrame:
+    frames = []
+    for s, t in pairs:
+        frames.append(frame_errors(exp, s, t, method_meshes(exp, s, t, methods, specs), surface=surface))
+    return pd.concat(frames, ignore_index=True)
+
+
+def summary_table(err: pd.DataFrame, methods, *, by: str | None = None, seed: int = 0) -> pd.DataFrame:
+    rows = []
+    err = err[err["tracked"]]
+    groups = [("all", err)] if by is None else [("all", err)] + list(err.groupby(by))
+    for g, sub in groups:
+        for m in methods:
+            v = sub.loc[sub["method"] == m, "error_cm"].to_numpy()
+            vs = sub.loc[sub["method"] == m, "surface_error_cm"].to_numpy()
+            if v.size == 0:
+                continue
+            lo, hi = bootstrap_ci(v, seed=seed)
+            rows.append({(by or "group"): g, "method": m, "frames": int(v.size), "mean_cm": round(float(v.mean()), 4),
+                         "std_cm": round(float(v.std()), 4), "ci95_lo_cm": round(lo, 4), "ci95_hi_cm": round(hi, 4),
+                         "surface_mean_cm": round(float(np.nanmean(vs)), 4) if np.isfinite(vs).any() else np.nan})
+    return pd.DataFrame(rows)
+
+
+def ordering_checks(err: pd.DataFrame, claims: list[tuple[str, str, str]]) -> pd.DataFrame:
+    """Paired bootstrap on the same frames for claims (a, relation, b): '<' or '<=' or 'within15%'."""
+    err = err[err["tracked"]]
+    piv = err.pivot_table(index=["subject", "take", "frame"], columns="method", values="error_cm")
+    rows = []
+    for a, rel, b in claims:
+        if a not in piv or b not in piv:
+            rows.append({"claim": f"{a} {rel} {b}", "holds": "not evaluated (method missing)"})
+            continue
+        ab = piv[[a, b]].dropna()
+        lo, hi, p = paired_bootstrap(ab[a].to_numpy(), ab[b].to_numpy())
+        ma, mb = ab[a].mean(), ab[b].mean()
+        if rel == "<":
+            holds = hi < 0
+        elif rel == "<=":
+            holds = lo <= 0 and ma <= mb * 1.0 + 1e-12 or hi < 0
+        else:  # within15%
+            holds = abs(ma - mb) <= 0.15 * mb
+        rows.append({"claim": f"{a} {rel} {b}", "mean_a_cm": round(ma, 4), "mean_b_cm": round(mb, 4),
+                     "diff_ci95_lo_cm": round(lo, 4), "diff_ci95_hi_cm": round(hi, 4),
+                     "holds": "yes" if holds else "no"})
+    return pd.DataFrame(rows)
+
+
+# ------------------------------------------------------------------------------ protocols
+def _header(proto, ds, seconds=None):
+    cmd = f"liplab evaluate {proto['protocol']} --dataset {ds.root}"
+    lines = [f"# {proto['title']}", "", proto.get("description", "").strip(), "",
+             f"Regenerate: `{cmd}` (or `make reproduce`). Dataset: `{ds.root.name}` "
+             f"(profile {ds.provenance.get('profile', '?')}, seed {ds.provenance.get('seed', '?')}). "
+             f"Errors are mean lip-region distances in cm after a per-frame rigid alignment on the mouth region "
+             f"(metric a); 'surface' is the distance to the raw HQ surface after rigid ICP (metric b)."]
+    if seconds is not None:
+        lines[-1] += f" Wall time {seconds:.0f} s."
+    return "\n".join(lines) + "\n"
+
+
+def run_table1(proto, ds, exp):
+    subjects = proto.get("test_subjects", ["S1", "S2", "S3", "S4"])
+    _check_subjects(ds, subjects, "test subjects")
+    methods = proto.get("methods", ["base", "contour", "ps", "ms", "gr"])
+    specs = standard_specs(ds, regressor=proto.get("regressor", "rbf"), feature_set=proto.get("features", "combined"))
+    pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
+    err = collect_errors(exp, pairs, methods, specs)
+    main = summary_table(err, methods)
+    paper = proto.get("paper", {})
+    main["paper_cm"] = [(_fmt(*paper[m]) if m in paper else "") for m in main["method"]]
+    main["label"] = [METHOD_LABELS.get(m, m) for m in main["method"]]
+    cat = summary_table(err, methods, by="category")
+    subj = summary_table(err, methods, by="subject")
+    claims = [("ms", "<", "base"), ("ps", "<", "base"), ("gr", "<", "base"), ("ms", "<", "contour"),
+              ("ps", "<", "contour"), ("gr", "<", "contour"), ("contour", "<=", "base"), ("gr", "within15%", "ms")]
+    checks = ordering_checks(err, claims)
+    shown = main[["label", "frames", "mean_cm", "std_cm", "ci95_lo_cm", "ci95_hi_cm", "surface_mean_cm", "paper_cm"]]
+    md = ["## Tracking error (all test frames of " + ", ".join(subjects) + ")", "", _md_table(shown), "",
+          proto.get("paper_note", ""), "", "## Orderings (paired bootstrap over the same frames, 95%)", "",
+          _md_table(checks), "", "## By category (mean cm)", "",
+          _md_table(cat.pivot(index="category", columns="method", values="mean_cm").reset_index().round(3)), "",
+          "## By subject (mean cm)", "",
+          _md_table(subj.pivot(index="subject", columns="method", values="mean_cm").reset_index().round(3))]
+    table = pd.concat([main.assign(section="all"), cat.assign(section="category"), subj.assign(section="subject")],
+                      ignore_index=True)
+    return "\n".join(md), table, err
+
+
+def _cv_rows(exp, spec: ModelSpec):
+    cv = exp.cv_table(spec)
+    if cv is None or len(cv) == 0:
+        return None
+    best = cv.loc[cv["val_error"].idxmin()]
+    return {"model": spec.name, "regressor": spec.regressor, "features": spec.feature_set,
+            "cv_rms": round(float(np.sqrt(best["val_error"])), 5),
+            "cv_rms_std": round(float(0.5 * best.get("val_error_std", np.nan) / np.sqrt(best["val_error"])), 5),
+            "sigma": float(best["sigma"]) if "sigma" in best else np.nan, "lam": float(best["lam"]),
+            "folds": int(best.get("n_folds", 0))}
+
+
+def run_features(proto, ds, exp, *, cv: bool):
+    from liplab.evaluation.experiments import train_subjects
+
+    subs = tuple(train_subjects(ds))
+    fsets = proto.get("feature_sets", ["pca", "distances", "combined"])
+    specs = {f: ModelSpec(f"ms_rbf_{f}", "rbf", f, subs) for f in fsets}
+    paper = proto.get("paper", {})
+    if cv:
+        rows = [_cv_rows(exp, specs[f]) for f in fsets]
+        t = pd.DataFrame([r for r in rows if r])
+        t["paper"] = [_fmt(*paper[f]) if f in paper else "" for f in t["features"]]
+        md = ["## Cross-validation error of the correction layer (RMS over held-out clips, leave-clips-out)", "",
+              _md_table(t), "", proto.get("paper_note", "")]
+        return "\n".join(md), t, None
+    subjects = proto.get("test_subjects", list(subs))
+    _check_subjects(ds, subjects, "test subjects")
+    pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
+    frames = []
+    for s, tk in pairs:
+        meshes = {"base": ds.subject(s).take(tk).read_mesh("Coarse").astype(np.float64)}
+        for f in fsets:
+            meshes[f] = exp.corrected(specs[f], s, tk)
+        frames.append(frame_errors(exp, s, tk, meshes))
+    err = pd.concat(frames, ignore_index=True)
+    methods = ["base"] + fsets
+    t = summary_table(err, methods)
+    t["paper_cm"] = [_fmt(*paper[m]) if m in paper else "" for m in t["method"]]
+    checks = ordering_checks(err, [("combined", "<", "pca"), ("combined", "<", "distances")])
+    md = ["## Tracking error by feature set (MS, RBF)", "", _md_table(t), "", proto.get("paper_note", ""), "",
+          "## Orderings (paired bootstrap)", "", _md_table(checks)]
+    return "\n".join(md), t, err
+
+
+def run_affine_vs_rbf(proto, ds, exp):
+    from liplab.evaluation.experiments import train_subjects
+
+    subs = tuple(train_subjects(ds))
+    f = proto.get("features", "combined")
+    specs = {r: ModelSpec(f"ms_{r}_{f}", r, f, subs) for r in ("affine", "rbf")}
+    rows = [_cv_rows(exp, specs[r]) for r in ("affine", "rbf")]
+    cvt = pd.DataFrame([r for r in rows if r])
+    subjects = proto.get("test_subjects", list(subs))
+    pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
+    frames = []
+    for s, tk in pairs:
+        meshes = {"base": ds.subject(s).take(tk).read_mesh("Coarse").astype(np.float64)}
+        for r in ("affine", "rbf"):
+            meshes[r] = exp.corrected(specs[r], s, tk)
+        frames.append(frame_errors(exp, s, tk, meshes))
+    err = pd.concat(frames, ignore_index=True)
+    t = summary_table(err, ["base", "affine", "rbf"])
+    checks = ordering_checks(err, [("rbf", "<", "affine"), ("affine", "<", "base")])
+    md = ["## Cross-validation error (RMS of the correction layer on held-out clips)", "", _md_table(cvt), "",
+          "## Tracking error on the test takes (MS)", "", _md_table(t), "", "## Orderings", "", _md_table(checks), "",
+          proto.get("paper_note", "")]
+    table = pd.concat([cvt.assign(section="cv"), t.assign(section="tracking")], ignore_index=True)
+    return "\n".join(md), table, err
+
+
+def run_hyperparameters(proto, ds, exp):
+    from liplab.evaluation.experiments import train_subjects
+
+    subs = tuple(train_subjects(ds))
+    spec = ModelSpec(f"ms_rbf_{proto.get('features', 'combined')}", "rbf", proto.get("features", "combined"), subs)
+    cv = exp.cv_table(spec).copy()
+    cv["cv_rms"] = np.sqrt(cv["val_error"])
+    piv = cv.pivot(index="lam", columns="sigma", values="cv_rms").round(5)
+    best = cv.loc[cv["val_error"].idxmin()]
+    md = [f"## λ/σ cross-validation grid (RBF, MS, {spec.feature_set} features): RMS layer error", "",
+          _md_table(piv.reset_index()), "",
+          f"Best: σ = {best['sigma']:g}, λ = {best['lam']:g} (RMS {np.sqrt(best['val_error']):.5f}). "
+          "σ is in units of the RMS per-feature distance between standardized feature vectors "
+          "(φ = exp(-|p-f|² / (M σ²))); λ multiplies the squared weight norm of a sum over frames.", "",
+          proto.get("paper_note", ""), "", "Figure: `hyperparameters.png`."]
+    return "\n".join(md), cv, None
+
+
+def run_outdoor(proto, ds, exp):
+    from liplab.evaluation.experiments import train_subjects
+
+    specs = standard_specs(ds)
+    groups = []
+    for s in proto.get("outdoor_subjects", ["S4", "S6"]):
+        if s in ds.subjects():
+            groups += [(s, t, "outdoor") for t in ds.subject(s).takes() if t.startswith("outdoor_")]
+    trained = set(train_subjects(ds))
+    for s in proto.get("unseen_subjects", ["S5", "S6"]):
+        if s in ds.subjects():
+            if s in trained:
+                raise InputError(f"protocol lists {s} as unseen but it has training takes")
+            groups += [(s, t, "unseen studio") for t in ds.subject(s).takes() if t.startswith("test_")]
+    if not groups:
+        raise InputError("the dataset has none of the protocol's outdoor or unseen-subject takes")
+    frames = []
+    for s, tk, g in groups:
+        methods = ["base", "ms", "gr"] + (["ps"] if f"ps:{s}" in specs else [])
+        e = frame_errors(exp, s, tk, method_meshes(exp, s, tk, methods, specs))
+        e["group"] = f"{g}: {s}"
+        frames.append(e)
+    err = pd.concat(frames, ignore_index=True)
+    t = summary_table(err, ["base", "ps", "ms", "gr"], by="group")
+    checks = ordering_checks(err, [("gr", "<", "base"), ("ms", "<", "base")])
+    md = ["## Outdoor takes (phone camera, other lighting, more head motion) and unseen subjects", "",
+          _md_table(t.pivot(index="group", columns="method", values="mean_cm").reset_index().round(3)), "",
+          _md_table(t), "", "## Orderings (all frames of these takes)", "", _md_table(checks), "",
+          proto.get("paper_note", "")]
+    return "\n".join(md), t, err
+
+
+RUNNERS = {
+    "table1": run_table1,
+    "table2": lambda p, d, e: run_features(p, d, e, cv=True),
+    "table3": lambda p, d, e: run_features(p, d, e, cv=False),
+    "affine_vs_rbf": run_affine_vs_rbf,
+    "hyperparameters": run_hyperparameters,
+    "outdoor": run_outdoor,
+}
+
+
+def run(name_or_path: str, dataset, *, reports: Path = Path("reports"), exp: Experiment | None = None) -> Path:
+    """Run one protocol; write reports/<name>.md and .csv (and <name>_frames.csv); return the .md path."""
+    from liplab.dataset import Dataset
+
+    proto = load_protocol(name_or_path)
+    ds = dataset if hasattr(dataset, "root") else Dataset.open(dataset)
+    exp = exp or Experiment(ds)
+    t0 = time.perf_counter()
+    body, table, err = RUNNERS[proto["protocol"]](proto, ds, exp)
+    reports = Path(reports)
+    reports.mkdir(parents=True, exist_ok=True)
+    name = proto["protocol"]
+    atomic_write_text(reports / f"{name}.csv", table.to_csv(index=False))
+    if err is not None:
+        atomic_write_text(reports / f"{name}_frames.csv", err.to_csv(index=False))
+    md = _header(proto, ds, time.perf_counter() - t0) + "\n" + body + "\n\n" + \
+        f"Data: `{name}.csv`" + (f", per-frame errors `{name}_frames.csv`" if err is not None else "") + ".\n"
+    atomic_write_text(reports / f"{name}.md", md)
+    log(f"wrote {reports / (name + '.md')} and {reports / (name + '.csv')}")
+    return reports / f"{name}.md"
+
+
+def run_synth(proto, ds, exp):
+    """The synthetic world: generation time per stage and the tracker's representational floor."""
+    import json
+
+    from liplab.synth import honesty
+    from liplab.synth.performance import EASY_CATEGORIES, HARD_CATEGORIES
+    from liplab.synth.recipe import parse_recipe
+
+    if not ds.recipe_text:
+        raise InputError(f"{ds.root} was not generated by `liplab synth` (no recipe): nothing to report")
+    raw = tomllib.loads(ds.recipe_text)
+    rec = parse_recipe(raw, ds.provenance.get("profile", "default"))
+    log_path = ds.root / "generation_log.json"
+    gen = json.loads(log_path.read_text()) if log_path.exists() else {}
+    controls, cats, idents = {}, {}, {}
+    for s in ds.subjects():
+        C, cc = [], []
+        for t in ds.subject(s).takes():
+            p = ds.root / s / "truth" / f"{t}.npz"
+            if t == "reference" or not p.exists():
+                continue
+            z = np.load(p, allow_pickle=False)
+            C.append(z["controls"].astype(np.float64))
+            cc += [str(c) for c in z["categories"]]
+        if C:
+            controls[s], cats[s], idents[s] = np.concatenate(C), cc, rec.subjects[s].identity
+    floor = honesty.floor_table(idents, controls, cats, max_frames_per_category=int(proto.get("max_frames", 40)))
+    per_cat = floor.groupby("category").apply(
+        lambda g: pd.Series({"frames": int(g["frames"].sum()),
+                             "floor_cm": round(float(np.average(g["floor_cm"], weights=g["frames"])), 4)}),
+        include_groups=False).reset_index()
+    hard = per_cat[per_cat["category"].isin(HARD_CATEGORIES)]
+    easy = per_cat[per_cat["category"].isin(EASY_CATEGORIES)]
+    secs = gen.get("seconds", {})
+    md = ["## Generation", "",
+          f"{gen.get('frames', '?')} frames of {len(ds.subjects())} subjects in {gen.get('seconds_total', float('nan')):.0f} s "
+          f"wall time ({gen.get('workers') or 1} worker(s)); summed stage times (s): "
+          + ", ".join(f"{k} {v:.0f}" for k, v in secs.items()), "",
+          "## The tracker's representational floor (best linear-model fit to the truth)", "",
+          "Identity fitted once on the subject's neutral; 75 expression weights in [0, 1] per frame by bounded "
+          "least squares on the mouth region; error = mean lip-region vertex distance (cm), true correspondence. "
+          f"Up to {int(proto.get('max_frames', 40))} frames per subject and category (seeded subsample).", "",
+          _md_table(per_cat), "",
+          f"Hard categories (rolling, pucker, sticky): frame-weighted floor "
+          f"{np.average(hard['floor_cm'], weights=hard['frames']):.3f} cm; "
+          f"easy (neutral, speech): {np.average(easy['floor_cm'], weights=easy['frames']):.3f} cm.", "",
+          "## Per subject (cm)", "",
+          _md_table(floor.pivot(index="category", columns="subject", values="floor_cm").round(3).reset_index()), "",
+          "Contact sheet: `contact_sheet.png`."]
+    return "\n".join(md), floor, None
+
+
+RUNNERS["synth"] = run_synth
+KNOWN_KEYS.add("max_frames")

@@ -1,0 +1,203 @@
+"""The main job (`liplab reproduce`, `make reproduce`): dataset → front end → correction → every report.
+
+Stages run the same library calls as the CLI commands a user would type. Each finished stage
+leaves a marker ``<dataset>/.liplab-stages/<stage>.json`` holding a content key: the hash of the
+stage's parameters, of the source code it runs, and of the keys of the stages it depends on.
+A rerun skips stages whose key is unchanged (an interrupted run resumes), and reruns a stage and
+everything after it when its code, its parameters or an upstream result changed, so results of
+different seeds or code versions are never mixed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from liplab.errors import InputError
+from liplab.evaluation.experiments import code_key
+from liplab.io_utils import atomic_write_text
+from liplab.log import log
+
+RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "default.toml"
+
+
+@dataclass
+class Stage:
+    name: str
+    run: Callable[[], object]
+    code: tuple[str, ...]
+    params: dict = field(default_factory=dict)
+    deps: tuple[str, ...] = ()
+    what: str = ""
+
+
+class StageRunner:
+    def __init__(self, marker_dir: Path):
+        self.marker_dir = marker_dir
+        self.keys: dict[str, str] = {}
+        self.seconds: dict[str, float] = {}
+        self.cached: dict[str, bool] = {}
+
+    def key(self, st: Stage) -> str:
+        h = hashlib.sha256()
+        h.update(json.dumps([st.name, st.params, code_key(*st.code), [self.keys[d] for d in st.deps]],
+                            sort_keys=True, default=str).encode())
+        return h.hexdigest()[:20]
+
+    def run(self, st: Stage):
+        k = self.key(st)
+        marker = self.marker_dir / f"{st.name}.json"
+        if marker.exists():
+            try:
+                done = json.loads(marker.read_text())
+            except ValueError:
+                done = {}
+            if done.get("key") == k:
+                self.keys[st.name] = k
+                self.seconds[st.name] = float(done.get("seconds", 0.0))
+                self.cached[st.name] = True
+                log(f"stage {st.name}: up to date (cached, key {k})")
+                return
+        log(f"stage {st.name}: running ({st.what})")
+        t0 = time.perf_counter()
+        st.run()
+        dt = time.perf_counter() - t0
+        self.marker_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(marker, json.dumps({"key": k, "seconds": round(dt, 1), "finished": time.time()}))
+        self.keys[st.name] = k
+        self.seconds[st.name] = dt
+        self.cached[st.name] = False
+        log(f"stage {st.name}: done in {dt:.1f} s")
+
+
+def _cli(*argv):
+    from liplab.cli import main
+
+    code = main([str(a) for a in argv])
+    if code != 0:
+        raise InputError(f"`liplab {' '.join(map(str, argv))}` failed with exit code {code}")
+
+
+def stages(dataset: Path, reports: Path, *, profile: str, recipe: Path, workers: int | None,
+           generate: bool) -> list[Stage]:
+    par = ["--workers", str(workers)] if workers else []
+    out = []
+    if generate:
+        out.append(Stage("synth", lambda: _cli("synth", recipe, "--out", dataset, "--profile", profile, "--overwrite",
+                                               *par),
+                         ("synth", "dataset"), {"profile": profile, "recipe": Path(recipe).read_text()},
+                         what="generate the synthetic dataset"))
+    base = ("synth",) if generate else ()
+    out += [
+        Stage("inpaint", lambda: _cli("inpaint", dataset, "--overwrite", *par), ("inpaint", "dataset"), deps=base,
+              what="geometry-guided tattoo inpainting"),
+        Stage("contours", lambda: (_cli("contours", "train", dataset, "--out", dataset / "detectors", "--overwrite"),
+                                   _cli("contours", "detect", dataset, "--models", dataset / "detectors",
+                                        "--overwrite", *par)),
+              ("contours", "dataset"), deps=("inpaint",), what="train and run the boosted lip-contour detectors"),
+        Stage("track", lambda: _cli("track", dataset, "--overwrite", *par), ("tracking", "dataset"), deps=base,
+              what="coarse monocular tracking"),
+        Stage("correspond", lambda: _cli("correspond", dataset, "--overwrite"),
+              ("geometry", "correction.py"), deps=("track",), what="dense tracker↔HQ correspondence (§4.1)"),
+        Stage("contour_baseline", lambda: _cli("baseline", dataset, "--overwrite"),
+              ("evaluation/contour_baseline.py", "tracking"), deps=("track", "contours", "correspond"),
+              what="model-based Contour baseline"),
+        Stage("protocols", lambda: _cli("evaluate", "all", "--dataset", dataset, "--reports", reports),
+              ("evaluation", "features.py", "regress.py", "correction.py", "geometry"),
+              deps=("contours", "correspond", "contour_baseline"), what="train PS/MS/GR and run every protocol"),
+        Stage("figures", lambda: make_figures(dataset, reports), ("evaluation",), deps=("protocols",),
+              what="figures"),
+    ]
+    return out
+
+
+def make_figures(dataset: Path, reports: Path) -> None:
+    import pandas as pd
+
+    from liplab.dataset import Dataset
+    from liplab.evaluation import figures
+    from liplab.evaluation.experiments import Experiment, ModelSpec, standard_specs, train_subjects
+    from liplab.evaluation.protocols import method_meshes
+
+    ds = Dataset.open(dataset)
+    exp = Experiment(ds)
+    figures.contact_sheet(ds, reports / "contact_sheet.png")
+    frames = pd.read_csv(reports / "table1_frames.csv")
+    specs = standard_specs(ds)
+    subj = "S2" if "S2" in ds.subjects() else train_subjects(ds)[0]
+    take = sorted(frames.loc[frames["subject"] == subj, "take"].unique())[0]
+    figures.error_curves(frames, subj, take, [m for m in ("base", "contour", "ms", "gr") if m in set(frames["method"])],
+                         reports / "error_curve.png")
+    meshes = method_meshes(exp, subj, take, ["base", "ps", "ms", "gr"], specs, write=False)
+    base = frames[(frames["subject"] == subj) & (frames["take"] == take) & (frames["method"] == "base")]
+    hard = base[base["category"].isin(["rolling", "pucker", "sticky"])]
+    f = int((hard if len(hard) else base).sort_values("error_cm").iloc[-1]["frame"])
+    figures.error_heatmaps(exp, subj, take, f, meshes, reports / "error_heatmap.png")
+    picks = []
+    for cat in ("rolling", "pucker"):
+        c = base[base["category"] == cat]
+        if len(c):
+            picks.append(int(c.sort_values("error_cm").iloc[-1]["frame"]))
+    if picks:
+        figures.side_views(exp, subj, take, picks, {"base": meshes["base"], "ours (MS)": meshes["ms"]},
+                           reports / "side_views.png")
+    spec = ModelSpec("ms_rbf_combined", "rbf", "combined", tuple(train_subjects(ds)))
+    cv = exp.cv_table(spec)
+    if cv is not None:
+        figures.cv_surface(cv, reports / "hyperparameters.png")
+
+
+REPORT_FILES = {
+    "table1.md": "Table 1: tracking error, Base | Contour | PS | MS | GR, with orderings and bootstrap intervals",
+    "table2.md": "Table 2: feature ablation as cross-validation error",
+    "table3.md": "Table 3: feature ablation as tracking error",
+    "affine_vs_rbf.md": "Affine vs RBF: cross-validation and tracking error",
+    "hyperparameters.md": "λ/σ cross-validation grid (figure hyperparameters.png)",
+    "outdoor.md": "Outdoor takes and unseen subjects, with ground truth",
+    "front_end.md": "Front end: inpainting PSNR/SSIM, contour F-measures, tracker error",
+    "synth.md": "The synthetic world: generation time per stage, the tracker's representational floor",
+    "performance.md": "Benchmarks (`liplab bench`), each against a reference implementation",
+    "contact_sheet.png": "Rendered frames: studio (tattooed, clean), rig views, outdoor",
+    "error_heatmap.png": "Per-vertex error heat maps, Base vs Ours (Fig. 15 style)",
+    "error_curve.png": "Per-frame error of a test take",
+    "side_views.png": "Side views of rolling and protrusion frames (Fig. 11/13 style)",
+}
+
+
+def write_readme(reports: Path, runner: StageRunner, dataset: Path, wall: float, profile: str) -> Path:
+    import os
+
+    lines = ["# liplab reports", "",
+             f"Generated by `liplab reproduce --profile {profile}` (`make reproduce`) on dataset `{dataset}`. "
+             "Every table is rendered from the CSV beside it; every number can be traced to a CSV row.", "",
+             "| file | what it shows |", "|---|---|"]
+    for f, what in REPORT_FILES.items():
+        if (reports / f).exists():
+            lines.append(f"| [{f}]({f}) | {what} |")
+    lines += ["", "## Machine", "",
+              f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}, "
+              f"{platform.platform()}", "", "## Wall time per stage", "", "| stage | seconds | |", "|---|---:|---|"]
+    for k, v in runner.seconds.items():
+        lines.append(f"| {k} | {v:.0f} | {'cached (from an earlier run)' if runner.cached.get(k) else ''} |")
+    lines += [f"| total (this run) | {wall:.0f} | |", ""]
+    return atomic_write_text(reports / "README.md", "\n".join(lines))
+
+
+def reproduce(*, dataset: Path | None = None, profile: str = "default", reports: Path = Path("reports"),
+              workers: int | None = None) -> Path:
+    t0 = time.perf_counter()
+    generate = dataset is None
+    dataset = Path(dataset or Path("datasets") / profile).absolute()
+    reports = Path(reports).absolute()
+    reports.mkdir(parents=True, exist_ok=True)
+    if not generate and not (dataset / "dataset.usda").exists():
+        raise InputError(f"{dataset} is not a liplab dataset")
+    runner = StageRunner(dataset.parent / f".{dataset.name}.stages" if generate else dataset / ".liplab-stages")
+    for st in stages(dataset, reports, profile=profile, recipe=RECIPE, workers=workers, generate=generate):
+        runner.run(st)
+    return write_readme(reports, runner, dataset, time.perf_counter() - t0, profile)
