@@ -27,6 +27,11 @@ IDENTITY_STD = {"upper_height": 0.15, "lower_height": 0.18, "upper_fullness": 0.
                 "mouth_half_width": 0.22, "cupid_bow": 0.06, "philtrum": 0.05, "chin": 0.15,
                 "face_width": 0.06, "nose": 0.12}
 LEVELS = (1 / 3, 2 / 3, 1.0)
+# The tracker's mouth-region mask (the correction layer's region and the metric's alignment region):
+# the mouth region of the parameter domain plus the surrounding skin out to ~3 cm beyond the lips
+# (chin top, nasolabial area), like the paper's Fig. 7. A tighter mask pins the layer's boundary
+# where the coarse tracker is still wrong and caps what any correction can achieve.
+CORRECTION_T = fm.T_MOUTH + 0.25 * (1 - fm.T_MOUTH)
 TRACKED_CONTROLS = tuple(c for c in fm.CONTROLS if c != "sticky")   # 25 controls -> 75 blendshapes
 
 # model coordinates: X_model = MODEL_SCALE * R_MODEL^T (X_face - MODEL_ORIGIN)  (mm, own origin/orientation)
@@ -153,5 +158,5 @@ def build_tracker_model() -> TrackerModel:
     return TrackerModel(
         faces=topo.faces, neutral=neutral, identity_basis=np.array(basis), blendshapes=blend,
         blendshape_names=names, landmark_tri=tri, landmark_bary=bary,
-        mouth_vertices=topo.mouth_vertices(), lip_vertices=topo.lip_vertices(),
+        mouth_vertices=topo.t <= CORRECTION_T + 1e-9, lip_vertices=topo.lip_vertices(),
         contour_field=topo.s, contour_level=fm.S_BORDER, u=topo.u, t=topo.t)
