@@ -32,72 +32,33 @@ from liplab.errors import InputError
 from liplab.features import (FEATURE_SETS, ContourSamples, ShapePCA, contour_distances, contour_samples,
                              inter_ocular, rotation_compensated_distances)
 from liplab.log import log, progress, warn
+from liplab.tracking.model import FaceModel
 
 MONO = "mono"
 MODEL_KIND = "liplab-correction"
 
 
 # ------------------------------------------------------------------------------- tracker model
-@dataclass
-class FaceModelArrays:
-    """The tracker's linear model as stored in ``<dataset>/tracker/model.npz`` (model space, any unit)."""
-
-    faces: np.ndarray
-    neutral: np.ndarray
-    identity_basis: np.ndarray
-    blendshapes: np.ndarray
-    landmark_tri: np.ndarray
-    landmark_bary: np.ndarray
-    mouth_vertices: np.ndarray
-    lip_vertices: np.ndarray
-    contour_field: np.ndarray
-    contour_level: float
-
-    @classmethod
-    def load(cls, path: str | Path) -> "FaceModelArrays":
-        from liplab.modelio import load_model
-
-        arrays, meta = load_model(path)
-        missing = [k for k in ("faces", "neutral", "identity_basis", "blendshapes", "landmark_tri", "landmark_bary",
-                               "mouth_vertices", "lip_vertices", "contour_field") if k not in arrays]
-        if missing:
-            raise InputError(f"{path}: tracker model lacks array(s) {', '.join(missing)}")
-        return cls(faces=arrays["faces"].astype(np.int64), neutral=arrays["neutral"].astype(np.float64),
-                   identity_basis=arrays["identity_basis"], blendshapes=arrays["blendshapes"],
-                   landmark_tri=arrays["landmark_tri"], landmark_bary=arrays["landmark_bary"],
-                   mouth_vertices=arrays["mouth_vertices"].astype(bool), lip_vertices=arrays["lip_vertices"].astype(bool),
-                   contour_field=arrays["contour_field"], contour_level=float(meta.get("contour_level", 0.5)))
-
-    def shape(self, alpha, w=None) -> np.ndarray:
-        V = self.neutral + np.tensordot(alpha, self.identity_basis, axes=(-1, 0))
-        return V if w is None else V + np.tensordot(w, self.blendshapes, axes=(-1, 0))
-
-    def landmarks(self, V: np.ndarray) -> np.ndarray:
-        tri = self.faces[self.landmark_tri]
-        return np.einsum("...lkc,lk->...lc", V[..., tri, :], self.landmark_bary)
-
-    @property
-    def face_mask(self) -> np.ndarray:
-        """(T,) bool: mouth-mask triangles (all three vertices in the mouth region) — the correction layer."""
-        return self.mouth_vertices[self.faces].all(axis=1)
-
-    def stable_vertices(self, frac: float = 0.05) -> np.ndarray:
-        """(V,) bool: skull-attached vertices outside the mouth region that no blendshape moves by more
-        than ``frac`` of the largest blendshape motion (used for rigid alignment of the truth)."""
-        motion = np.linalg.norm(self.blendshapes, axis=-1).max(axis=0)
-        return (~self.mouth_vertices) & (motion <= frac * motion.max())
-
-    def topology_hash(self) -> str:
-        h = hashlib.sha256(np.ascontiguousarray(self.faces, dtype=np.int64).tobytes())
-        h.update(str(len(self.neutral)).encode())
-        return h.hexdigest()[:16]
+def load_face_model(dataset_root: str | Path) -> FaceModel:
+    """The tracker's linear model of a dataset (``<root>/tracker/model.npz``)."""
+    return FaceModel.for_dataset(dataset_root)
 
 
-def load_face_model(dataset_root: str | Path) -> FaceModelArrays:
-    path = Path(dataset_root) / "tracker" / "model.npz"
-    if not path.exists():
-        raise InputError(f"{dataset_root}: no tracker model at tracker/model.npz")
-    return FaceModelArrays.load(path)
+def face_mask(model: FaceModel) -> np.ndarray:
+    """(T,) bool: mouth-mask triangles (all three vertices in the mouth region) — the correction layer."""
+    return model.mouth_vertices[model.faces].all(axis=1)
+
+
+def stable_vertices(model: FaceModel, frac: float = 0.05) -> np.ndarray:
+    """(V,) bool: skull-attached vertices outside the mouth region that no blendshape moves by more
+    than ``frac`` of the largest blendshape motion (used for the rigid alignment of the truth)."""
+    motion = np.linalg.norm(model.blendshapes, axis=-1).max(axis=0)
+    return (~model.mouth_vertices) & (motion <= frac * motion.max())
+
+
+def neutral_shape(model: FaceModel, alpha: np.ndarray) -> np.ndarray:
+    """(V, 3) the model's neutral (all expression weights 0) with identity ``alpha``."""
+    return model.shape(alpha, np.zeros(model.n_blendshapes))
 
 
 # ------------------------------------------------------------------------------ rigid helpers
@@ -137,7 +98,7 @@ class SubjectContext:
     """What every take of a subject shares (all from monocular tracking + the reference capture)."""
 
     name: str
-    model: FaceModelArrays
+    model: FaceModel
     alpha: np.ndarray
     C0: np.ndarray                         # (V, 3) tracker neutral with the subject's identity, model space
     tri: np.ndarray | None = None          # embedding of tracker vertices on the HQ topology
@@ -160,9 +121,9 @@ def tracker_identity(subject) -> tuple[np.ndarray, float]:
     return np.asarray(arr["alpha"], np.float64), float(np.asarray(arr.get("scale", 1.0)))
 
 
-def load_subject_context(subject, model: FaceModelArrays, *, need_correspondence: bool = True) -> SubjectContext:
+def load_subject_context(subject, model: FaceModel, *, need_correspondence: bool = True) -> SubjectContext:
     alpha, _ = tracker_identity(subject)
-    C0 = model.shape(alpha)
+    C0 = neutral_shape(model, alpha)
     ctx = SubjectContext(name=subject.name, model=model, alpha=alpha, C0=C0,
                          iod_model=float(inter_ocular(model.landmarks(C0))))
     if "correspondence" in subject.array_groups():
@@ -176,7 +137,7 @@ def load_subject_context(subject, model: FaceModelArrays, *, need_correspondence
     return ctx
 
 
-def correspond_subject(subject, model: FaceModelArrays, *, overwrite: bool = False) -> dict:
+def correspond_subject(subject, model: FaceModel, *, overwrite: bool = False) -> dict:
     """§4.1: register the tracked reference frame onto the HQ reference capture; store the embedding.
 
     Landmarks: the tracker's 68 landmark points on its tracked reference mesh and the 68
@@ -236,7 +197,7 @@ def canonical_truth(take, ctx: SubjectContext) -> np.ndarray:
         raise InputError(f"take {take.name} has no ground truth (HQ) mesh")
     H = take.read_mesh("GroundTruth").astype(np.float64)
     Hh = resample(H, ctx.hq_faces, Embedding(ctx.tri, ctx.bary))
-    stable = ctx.model.stable_vertices()
+    stable = stable_vertices(ctx.model)
     M = _kabsch_batch(Hh[:, stable], np.broadcast_to(ctx.H_ref_hat[stable], Hh[:, stable].shape))
     aligned = _apply(M, Hh)
     return _apply(_invert_similarity(ctx.model_to_world), aligned)
@@ -281,7 +242,10 @@ class FeatureExtractor:
         if self.feature_set not in FEATURE_SETS:
             raise InputError(f"unknown feature set '{self.feature_set}'; valid: {', '.join(FEATURE_SETS)}")
 
-    def fit(self, model: FaceModelArrays) -> "FeatureExtractor":
+    def fit(self, model: FaceModel) -> "FeatureExtractor":
+        if model.contour_field is None or model.contour_level is None:
+            raise InputError("the tracker model has no contour_field / contour_level (needed for the contour "
+                             "distance features); add them to tracker/model.npz")
         self.pca_ = ShapePCA.fit(model.blendshapes, model.mouth_vertices, keep=self.keep)
         self.samples_ = contour_samples(model.neutral, model.faces, model.contour_field, model.contour_level,
                                         model.mouth_vertices)
@@ -364,12 +328,8 @@ def take_data(take, ctx: SubjectContext, fx: FeatureExtractor, *, with_layer: bo
         H = canonical_truth(take, ctx)
         from liplab.geometry import correction_layer
 
-        Y = correction_layer(C, H, ctx.model.faces, ctx.model.face_mask).reshape(len(C), -1).astype(np.float32)
+        Y = correction_layer(C, H, ctx.model.faces, face_mask(ctx.model)).reshape(len(C), -1).astype(np.float32)
     return TakeData(ctx.name, take.name, X, Y, valid, take.categories() or [""] * len(C))
-
-
-def topology_hash(model: FaceModelArrays) -> str:
-    return model.topology_hash()
 
 
 # -------------------------------------------------------------------------------- the model
@@ -382,7 +342,8 @@ class CorrectionModel:
     """
 
     def __init__(self, regressor: str = "rbf", feature_set: str = "combined", *, rotation_compensation: bool = False,
-                 sigmas=None, lambdas=None, prototype_stride: int = 10, n_folds: int | None = 5):
+                 sigmas=None, lambdas=None, prototype_stride: int = 10, n_folds: int | None = 5,
+                 clip_frames: int = 20):
         if regressor not in ("rbf", "affine"):
             raise InputError(f"unknown regressor '{regressor}'; use rbf or affine")
         self.regressor = regressor
@@ -392,17 +353,24 @@ class CorrectionModel:
         self.lambdas = lambdas
         self.prototype_stride = prototype_stride
         self.n_folds = n_folds
+        self.clip_frames = clip_frames
 
-    def make_extractor(self, model: FaceModelArrays) -> FeatureExtractor:
+    def make_extractor(self, model: FaceModel) -> FeatureExtractor:
         return FeatureExtractor(self.feature_set, self.rotation_compensation).fit(model)
 
-    def fit(self, data: list[TakeData], model: FaceModelArrays, fx: FeatureExtractor | None = None) -> "CorrectionModel":
+    def fit(self, data: list[TakeData], model: FaceModel, fx: FeatureExtractor | None = None, *,
+            executor=None) -> "CorrectionModel":
+        """Fit on the takes' valid frames; λ/σ by cross-validation (its (fold, σ) pairs as tasks on
+        ``executor``, a :class:`liplab.parallel.Executor`, when given: exactly the same table)."""
         from liplab import regress
 
         self.extractor_ = fx or self.make_extractor(model)
         X = np.concatenate([d.X for d in data])
         Y = np.concatenate([d.Y for d in data])
-        groups = np.concatenate([[f"{d.subject}/{d.take}"] * len(d.X) for d in data])
+        # cross-validation holds out *clips* of clip_frames consecutive frames (a take here covers one
+        # phenomenon, so holding out whole takes would validate on phenomena absent from training)
+        groups = np.concatenate([[f"{d.subject}/{d.take}/{i // self.clip_frames}" for i in range(len(d.X))]
+                                 for d in data])
         ok = np.concatenate([d.valid for d in data])
         if ok.sum() == 0:
             raise InputError("empty training set: no tracked frames with finite features")
@@ -416,7 +384,7 @@ class CorrectionModel:
         if (len(lam) > 1 or (self.regressor == "rbf" and len(sig) > 1)) and n_groups >= 2:
             cv = regress.cross_validate_groups(X, Y, groups, sig, lam, model=self.regressor,
                                                n_folds=min(self.n_folds or n_groups, n_groups),
-                                               prototype_stride=self.prototype_stride)
+                                               prototype_stride=self.prototype_stride, executor=executor)
             best = regress.best_params(cv)
             self.cv_ = cv
         else:
@@ -432,10 +400,10 @@ class CorrectionModel:
             self.ood_prototypes_ = (X[::self.prototype_stride] - self.reg_.mean_) / self.reg_.scale_ \
                 if hasattr(self.reg_, "mean_") else X[::self.prototype_stride]
         self.params_ = best
-        self.topology_hash_ = model.topology_hash()
-        self.face_mask_ = model.face_mask
+        self.topology_hash_ = model.topology_hash
+        self.face_mask_ = face_mask(model)
         self.n_train_ = int(len(X))
-        self.train_groups_ = sorted(set(groups.tolist()))
+        self.train_groups_ = sorted({g.rsplit("/", 1)[0] for g in groups.tolist()})
         return self
 
     def predict_layer(self, X: np.ndarray) -> np.ndarray:
@@ -464,13 +432,13 @@ class CorrectionModel:
         return save_model(path, arrays, meta, overwrite=overwrite)
 
     @classmethod
-    def load(cls, path: str | Path, *, model: FaceModelArrays | None = None, feature_set: str | None = None):
+    def load(cls, path: str | Path, *, model: FaceModel | None = None, feature_set: str | None = None):
         from liplab import __version__, regress
         from liplab.modelio import load_model
 
         expect = {"kind": MODEL_KIND, "liplab_version": __version__}
         if model is not None:
-            expect["topology_hash"] = model.topology_hash()
+            expect["topology_hash"] = model.topology_hash
         if feature_set is not None:
             expect["feature_set"] = feature_set
         arrays, meta = load_model(path, expect=expect)
@@ -491,10 +459,10 @@ class CorrectionModel:
 
 
 # ------------------------------------------------------------------------------- correcting
-def make_reconstructor(ctx: SubjectContext, face_mask: np.ndarray):
+def make_reconstructor(ctx: SubjectContext, mask: np.ndarray):
     from liplab.geometry import Reconstructor
 
-    return Reconstructor(ctx.C0, ctx.model.faces, face_mask)
+    return Reconstructor(ctx.C0, ctx.model.faces, mask)
 
 
 def correct_take(take, ctx: SubjectContext, cm: CorrectionModel, *, reconstructor=None, batch: int = 64):
@@ -519,7 +487,7 @@ def correct_take(take, ctx: SubjectContext, cm: CorrectionModel, *, reconstructo
 
 
 # ------------------------------------------------------------------------------ stage helpers
-def collect(ds, pairs, fx: FeatureExtractor, model: FaceModelArrays, *, with_layer: bool = True,
+def collect(ds, pairs, fx: FeatureExtractor, model: FaceModel, *, with_layer: bool = True,
             contexts: dict | None = None) -> list[TakeData]:
     """TakeData of (subject, take name) pairs, with a progress bar; subject contexts cached in ``contexts``."""
     contexts = {} if contexts is None else contexts
@@ -533,7 +501,7 @@ def collect(ds, pairs, fx: FeatureExtractor, model: FaceModelArrays, *, with_lay
 
 def train(dataset, *, subjects: str | None, takes: str | None = "train_*", regressor: str = "rbf",
           feature_set: str = "combined", rotation_compensation: bool = False, sigma=None, lam=None,
-          out: str | Path, overwrite: bool = False) -> tuple[CorrectionModel, dict]:
+          out: str | Path, overwrite: bool = False, executor=None) -> tuple[CorrectionModel, dict]:
     """Train a correction model on the chosen takes and save it (`liplab train`)."""
     from liplab.dataset.select import select_takes
 
@@ -549,15 +517,19 @@ def train(dataset, *, subjects: str | None, takes: str | None = "train_*", regre
     missing = [f"{d.subject}/{d.take}" for d in data if d.Y is None]
     if missing:
         raise InputError(f"takes without ground truth cannot train: {', '.join(missing)}")
-    cm.fit(data, model, fx)
+    cm.fit(data, model, fx, executor=executor)
     cm.save(out, overwrite=overwrite, extra_meta={"dataset": str(ds.root), "takes": [f"{s.name}/{t}" for s, t in pairs]})
     info = {"frames": cm.n_train_, "takes": len(pairs), "params": cm.params_, "features": fx.n_features}
     return cm, info
 
 
 def correct(dataset, *, model_path: str | Path, subjects: str | None = None, takes: str | None = None,
-            name: str | None = None, overwrite: bool = False) -> list[dict]:
-    """Correct the chosen takes with a trained model and write ``Corrected/<name>`` (`liplab correct`)."""
+            name: str | None = None, overwrite: bool = False, executor=None) -> list[dict]:
+    """Correct the chosen takes with a trained model and write ``Corrected/<name>`` (`liplab correct`).
+
+    ``executor`` (:class:`liplab.parallel.Executor` on a cluster): one task per take
+    (:func:`correct_take_task`); same results, in the same order.
+    """
     from liplab.dataset.select import select_takes
 
     ds, pairs = select_takes(dataset, subjects=subjects, takes=takes)
@@ -565,6 +537,8 @@ def correct(dataset, *, model_path: str | Path, subjects: str | None = None, tak
     cm = CorrectionModel.load(model_path, model=model)
     name = name or Path(model_path).stem.replace("-", "_").replace(".", "_")
     which = f"Corrected/{name}"
+    if executor is not None and executor.distributed:
+        return _correct_on_executor(executor, ds, pairs, model_path, name, overwrite)
     results, recs = [], {}
     for sub, tname in pairs:
         take = sub.take(tname)
@@ -581,4 +555,35 @@ def correct(dataset, *, model_path: str | Path, subjects: str | None = None, tak
         take.save()
         results.append({"subject": sub.name, "take": tname, "frames": len(V), "corrected": int(ok.sum()),
                         "ood_mean": float(np.nanmean(ood)) if ok.any() else float("nan"), "path": str(take.path)})
+    return results
+
+
+def correct_take_task(root: str, model_path: str, subject: str, take: str, name: str, overwrite: bool) -> dict:
+    """Worker task: :func:`correct` of one take (opens the dataset and the model itself, writes the take
+    atomically); returns its result dict."""
+    return correct(Path(root) / subject / take, model_path=model_path, name=name, overwrite=overwrite)[0]
+
+
+def _correct_on_executor(executor, ds, pairs, model_path, name: str, overwrite: bool) -> list[dict]:
+    from liplab.parallel import Task, remove_stale_temporaries
+
+    which = f"Corrected/{name}"
+    todo = []
+    for sub, tname in pairs:      # refuse before anything is written, like the in-process run does per take
+        take = sub.take(tname)
+        if which in take.meshes() and not overwrite:
+            raise InputError(f"take {sub.name}/{tname} already has {which} (use --overwrite to replace it)")
+        todo.append((sub.name, tname, take.num_frames))
+    order = sorted(range(len(todo)), key=lambda i: -todo[i][2])       # longest takes first
+    mp = str(Path(model_path).resolve())
+    tasks = [Task(correct_take_task, (str(ds.root), mp, todo[i][0], todo[i][1], name, overwrite),
+                  f"{todo[i][0]}/{todo[i][1]} frames 0-{max(todo[i][2] - 1, 0)}") for i in order]
+    try:
+        res = executor.run(tasks, desc="correct")
+    finally:
+        for s in dict.fromkeys(s for s, _, _ in todo):
+            remove_stale_temporaries(ds.root / s)     # left by a worker killed while writing
+    results = [None] * len(todo)
+    for i, r in zip(order, res):
+        results[i] = r
     return results

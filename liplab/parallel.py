@@ -6,7 +6,8 @@ the shared dataset root and return a small summary; the coordinator never holds 
 * default (``workers=None``): tasks run in this process, one after the other (no Dask import);
 * ``workers=N``: a ``distributed.LocalCluster`` of N single-threaded worker processes, with
   BLAS/OpenMP/Open3D threads set to 1 per worker;
-* ``scheduler="tcp://host:port"``: an existing Dask cluster.
+* ``scheduler="tcp://host:port"``: an existing Dask cluster (its workers need the dataset root at
+  the same path, and should run with :data:`SINGLE_THREAD_ENV` set).
 
 A failing task is retried (``retries``) and, if it still fails, reported with its label (take,
 frame range) after the other tasks have finished. A worker that dies mid-task has its task re-run
@@ -16,6 +17,7 @@ name (stale temporary files of a killed worker are removed by :func:`remove_stal
 
 from __future__ import annotations
 
+import itertools
 import os
 import re
 from dataclasses import dataclass
@@ -26,7 +28,12 @@ from liplab.errors import LiplabError
 from liplab.log import log, progress
 
 SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                     "NUMEXPR_NUM_THREADS": "1", "LIPLAB_NUM_THREADS": "1", "MALLOC_ARENA_MAX": "2"}
+                     "NUMEXPR_NUM_THREADS": "1", "OPENCV_FOR_THREADS_NUM": "1", "LIPLAB_NUM_THREADS": "1",
+                     "MALLOC_ARENA_MAX": "2",
+                     # per-frame bars inside tasks would interleave on the terminal: the coordinator's
+                     # bar follows task completion instead
+                     "LIPLAB_PROGRESS": "0"}
+_RUNS = itertools.count()
 
 
 @dataclass
@@ -43,6 +50,14 @@ class TaskFailures(LiplabError):
 
 
 class Executor:
+    """Runs :class:`Task` lists in-process (default) or on a Dask cluster.
+
+    A context manager; entering it starts (or connects to) the cluster, and it may be entered
+    again while open (nested stages share one cluster; it is closed when the outermost ``with``
+    ends). :meth:`run` enters it itself when needed, so ``Executor(2).run(tasks, desc=...)``
+    works too (one cluster per call).
+    """
+
     def __init__(self, workers: int | None = None, scheduler: str | None = None, *, retries: int = 2):
         if workers is not None and workers < 1:
             raise LiplabError(f"--workers must be >= 1, got {workers}")
@@ -51,36 +66,99 @@ class Executor:
         self.retries = retries
         self._client = None
         self._cluster = None
+        self._depth = 0
 
     @property
     def distributed(self) -> bool:
         return self.workers is not None or self.scheduler is not None
 
     def __enter__(self):
-        if self.distributed:
-            from distributed import Client, LocalCluster
-
-            if self.scheduler:
-                self._client = Client(self.scheduler)
-            else:
-                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                             env=dict(SINGLE_THREAD_ENV), dashboard_address=":0",
-                                             silence_logs=40)
-                self._client = Client(self._cluster)
-            link = getattr(self._client, "dashboard_link", None)
-            log(f"Dask cluster with {len(self._client.scheduler_info().get('workers', {}))} worker(s); "
-                f"dashboard: {link}")
+        self._depth += 1
+        if self.distributed and self._client is None:
+            try:
+                self._connect()
+            except BaseException:
+                self._depth -= 1
+                self._close()
+                raise
         return self
 
+    def _connect(self) -> None:
+        from distributed import Client, LocalCluster
+
+        if self.scheduler:
+            try:
+                self._client = Client(self.scheduler, timeout="20s")
+            except (OSError, TimeoutError) as err:
+                raise LiplabError(f"cannot connect to the Dask scheduler at {self.scheduler} ({err})") from None
+        else:
+            import dask
+
+            # The thread counts must be in the environment before a worker imports numpy, so they go into
+            # the nanny's "pre-spawn" variables. Dask's default MALLOC_TRIM_THRESHOLD_ is dropped: setting
+            # it turns off glibc's adaptive mmap threshold, and every large numpy temporary then costs an
+            # mmap + page faults (the contour detector ran 1.5-2x slower in a worker).
+            pre = {k: SINGLE_THREAD_ENV[k] for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                                                     "NUMEXPR_NUM_THREADS", "OPENCV_FOR_THREADS_NUM")}
+            saved = {k: os.environ.get(k) for k in (*pre, "MALLOC_TRIM_THRESHOLD_", "PYTHONHASHSEED")}
+            try:
+                # The active memory manager would drop the extra replicas of scattered inputs (sweep data):
+                # keep them, so that a killed worker never takes the only copy with it.
+                with dask.config.set({"distributed.nanny.pre-spawn-environ": pre,
+                                      "distributed.scheduler.active-memory-manager.start": False}):
+                    # loopback only: the scheduler, the workers and the dashboard are not reachable from outside
+                    self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                                 host="127.0.0.1", env=dict(SINGLE_THREAD_ENV),
+                                                 dashboard_address="127.0.0.1:0", silence_logs=40)
+            finally:
+                # the nanny sets its pre-spawn variables in *this* process's environment: undo that, so that
+                # in-process work started later (and its subprocesses) keeps the default threading
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
+            self._client = Client(self._cluster)
+        n = len(self._client.scheduler_info().get("workers", {}))
+        log(f"Dask cluster with {n} worker(s) at {self._client.scheduler.address}; "
+            f"dashboard: {getattr(self._client, 'dashboard_link', None)}")
+
     def __exit__(self, *exc):
+        self._depth = max(0, self._depth - 1)
+        if self._depth == 0:
+            self._close()
+
+    def _close(self) -> None:
         if self._client is not None:
             self._client.close()
         if self._cluster is not None:
             self._cluster.close()
         self._client = self._cluster = None
 
+    @property
+    def client(self):
+        """The ``distributed.Client`` while the executor is open on a cluster, else None."""
+        return self._client
+
+    def scatter(self, obj):
+        """Ship a large task input to the workers once (a Dask future standing for it); in-process,
+        ``obj`` itself. Pass the result in :attr:`Task.args`; call inside ``with executor:``."""
+        if not self.distributed:
+            return obj
+        if self._client is None:
+            raise LiplabError("Executor.scatter needs an open executor (use `with executor:`)")
+        return self._client.scatter(obj, broadcast=True, hash=False)
+
     def run(self, tasks: list[Task], *, desc: str) -> list[Any]:
         """Results in task order; raises :class:`TaskFailures` naming every failed task at the end."""
+        results, failed = self.run_collect(tasks, desc=desc)
+        if failed:
+            raise TaskFailures(f"{len(failed)} of {len(tasks)} {desc} task(s) failed: " + "; ".join(failed))
+        return results
+
+    def run_collect(self, tasks: list[Task], *, desc: str) -> tuple[list[Any], list[str]]:
+        """Like :meth:`run` but returns ``(results, failures)``: a failed task's result is None and
+        ``failures`` has one line per failed task, ``"<label>: <error>"`` (every other task finished)."""
         results: list[Any] = [None] * len(tasks)
         failed: list[str] = []
         if not self.distributed:
@@ -90,23 +168,29 @@ class Executor:
                 except LiplabError as err:
                     failed.append(f"{t.label}: {err}")
         else:
-            from distributed import as_completed
+            with self:
+                self._run_distributed(tasks, desc, results, failed)
+        return results, failed
 
-            futures = {}
-            for i, t in enumerate(tasks):
-                f = self._client.submit(t.fn, *t.args, retries=self.retries, pure=False,
-                                        key=f"{_safe(t.label)}-{i}-{os.getpid()}")
-                futures[f] = i
-            bar = progress(as_completed(list(futures)), desc=desc, total=len(tasks), unit="task")
-            for f in bar:
-                i = futures[f]
-                try:
-                    results[i] = f.result()
-                except Exception as err:  # noqa: BLE001 - reported with the task's label
-                    failed.append(f"{tasks[i].label}: {type(err).__name__}: {' '.join(str(err).split())}")
-        if failed:
-            raise TaskFailures(f"{len(failed)} of {len(tasks)} {desc} task(s) failed: " + "; ".join(failed))
-        return results
+    def _run_distributed(self, tasks: list[Task], desc: str, results: list, failed: list) -> None:
+        from distributed import as_completed
+
+        run = f"{os.getpid()}-{next(_RUNS)}"      # unique keys: a rerun never picks up an older result
+        futures = {}
+        for i, t in enumerate(tasks):
+            f = self._client.submit(t.fn, *t.args, retries=self.retries, pure=False,
+                                    key=f"{_safe(t.label)}-{i}-{run}")
+            futures[f] = i
+        errors = {}
+        # the bar advances as tasks complete, in whatever order the cluster finishes them
+        for f in progress(as_completed(list(futures)), desc=desc, total=len(tasks), unit="task"):
+            i = futures[f]
+            try:
+                results[i] = f.result()
+            except Exception as err:  # noqa: BLE001 - reported with the task's label
+                errors[i] = f"{tasks[i].label}: {type(err).__name__}: {' '.join(str(err).split())}"
+            f.release()
+        failed.extend(errors[i] for i in sorted(errors))   # in task order, like the in-process run
 
 
 def _with_retries(t: Task, retries: int):

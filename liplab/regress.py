@@ -606,7 +606,8 @@ def _group_folds(groups: np.ndarray, n_folds: int | None) -> list[tuple[np.ndarr
 
 
 def cross_validate_groups(X, Y, groups, sigmas=DEFAULT_SIGMAS, lambdas=DEFAULT_LAMBDAS, *, model: str = "rbf",
-                          n_folds: int | None = None, prototype_stride: int = 10, standardize: bool = True):
+                          n_folds: int | None = None, prototype_stride: int = 10, standardize: bool = True,
+                          executor=None):
     """Leave-clips-out cross-validation of the RBF network (or the affine baseline).
 
     ``groups`` (n,) gives each frame's clip id. With ``n_folds=None`` every clip
@@ -620,6 +621,11 @@ def cross_validate_groups(X, Y, groups, sigmas=DEFAULT_SIGMAS, lambdas=DEFAULT_L
     ``lam``, ``val_error`` (mean squared error over all held-out frames and
     outputs, pooled over folds), ``val_error_std`` (spread of the per-fold
     errors) and ``n_folds``.
+
+    ``executor`` (:class:`liplab.parallel.Executor` on a cluster): the target Gram matrix is computed
+    here, shipped to the workers once, and every (fold, σ) pair is one task
+    (:func:`cv_fold_task`); the per-fold errors are summed in the same order as in-process, so
+    the table is exactly equal.
     """
     import pandas as pd
 
@@ -637,13 +643,21 @@ def cross_validate_groups(X, Y, groups, sigmas=DEFAULT_SIGMAS, lambdas=DEFAULT_L
     D = Y.shape[1]
     sse = np.zeros((len(sig), lambdas.size))
     per_fold = np.zeros((len(folds), len(sig), lambdas.size))
-    for f, (tr, va) in enumerate(folds):
-        Ktt, Ktv, tvv = _centred_gram_blocks(K, tr, va)
-        for i, sigma in enumerate(sig):
-            Ptr, Pva = _sweep_designs(X[tr], X[va], sigma, prototype_stride, groups[tr], standardize)
-            E = _closed_form_errors(Ptr, Pva, Ktt, Ktv, tvv, lambdas)
-            sse[i] += E
-            per_fold[f, i] = E / (va.size * D)
+    if executor is not None and executor.distributed:
+        E_all = _cv_on_executor(executor, K, X, groups, folds, sig, lambdas, prototype_stride, standardize)
+        for f, (tr, va) in enumerate(folds):
+            for i in range(len(sig)):
+                E = E_all[f * len(sig) + i]
+                sse[i] += E
+                per_fold[f, i] = E / (va.size * D)
+    else:
+        for f, (tr, va) in enumerate(folds):
+            Ktt, Ktv, tvv = _centred_gram_blocks(K, tr, va)
+            for i, sigma in enumerate(sig):
+                Ptr, Pva = _sweep_designs(X[tr], X[va], sigma, prototype_stride, groups[tr], standardize)
+                E = _closed_form_errors(Ptr, Pva, Ktt, Ktv, tvv, lambdas)
+                sse[i] += E
+                per_fold[f, i] = E / (va.size * D)
     total = sum(va.size for _, va in folds) * D
     rows = []
     for i, sigma in enumerate(sig):
@@ -654,6 +668,52 @@ def cross_validate_groups(X, Y, groups, sigmas=DEFAULT_SIGMAS, lambdas=DEFAULT_L
                 row = {"sigma": float(sigma), **row}
             rows.append(row)
     return pd.DataFrame(rows)
+
+
+def cv_fold_task(K: np.ndarray, X: np.ndarray, groups: np.ndarray, tr: np.ndarray, va: np.ndarray, sigma,
+                 lambdas: np.ndarray, prototype_stride: int, standardize: bool,
+                 blas_threads: int | None = None) -> np.ndarray:
+    """Worker task of :func:`cross_validate_groups`: validation SSE (L,) of one fold and one σ
+    (``None``: affine) for every λ — the same computation as the in-process loop.
+
+    ``blas_threads``: run the BLAS calls with this many threads. OpenBLAS splits some products
+    differently with another thread count (a last-bit difference), so the coordinator passes its
+    own count and the table equals the in-process one exactly.
+    """
+    from contextlib import nullcontext
+
+    limit = nullcontext()
+    if blas_threads:
+        from threadpoolctl import threadpool_limits
+
+        limit = threadpool_limits(limits=int(blas_threads), user_api="blas")
+    with limit:
+        Ktt, Ktv, tvv = _centred_gram_blocks(K, tr, va)
+        Ptr, Pva = _sweep_designs(X[tr], X[va], sigma, prototype_stride, groups[tr], standardize)
+        return _closed_form_errors(Ptr, Pva, Ktt, Ktv, tvv, lambdas)
+
+
+def _blas_threads() -> int | None:
+    """Threads of this process's BLAS (None when unknown)."""
+    try:
+        from threadpoolctl import threadpool_info
+    except ImportError:  # pragma: no cover
+        return None
+    n = [i["num_threads"] for i in threadpool_info() if i.get("user_api") == "blas"]
+    return max(n) if n else None
+
+
+def _cv_on_executor(executor, K, X, groups, folds, sig, lambdas, prototype_stride, standardize) -> list:
+    from liplab.parallel import Task
+
+    with executor:
+        Kf, Xf, gf = executor.scatter(K), executor.scatter(X), executor.scatter(groups)
+        blas = _blas_threads()
+        tasks = [Task(cv_fold_task, (Kf, Xf, gf, tr, va, sigma, lambdas, prototype_stride, standardize, blas),
+                      f"cv fold {f + 1}/{len(folds)} ({va.size} held-out frames) "
+                      + ("affine" if sigma is None else f"sigma {sigma:g}"))
+                 for f, (tr, va) in enumerate(folds) for sigma in sig]
+        return executor.run(tasks, desc="cross-validation")
 
 
 def best_params(results) -> dict:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from liplab import features as ft
-from liplab.correction import (CorrectionModel, canonical_tracker, canonical_truth, load_face_model,
+from liplab.correction import (CorrectionModel, canonical_tracker, canonical_truth, face_mask, load_face_model,
                                load_subject_context)
 from liplab.errors import InputError
 
@@ -120,7 +120,7 @@ def test_layer_reproduces_truth_through_reconstruction(tracked):
     tk = sub.take("test_01")
     C, _, _ = canonical_tracker(tk)
     H = canonical_truth(tk, ctx)
-    fm = model.face_mask
+    fm = face_mask(model)
     rec = Reconstructor(ctx.C0, model.faces, fm)
     from liplab.geometry import erode_vertices
 

@@ -9,7 +9,10 @@ ground truth is never read): features -> RBF/affine regression of the correction
 layer -> Poisson reconstruction -> the tracked pose re-applied. Writes the corrected
 mesh, a per-frame out-of-distribution score (distance to the nearest training
 prototype in standardized feature space) and a per-frame 'corrected' flag
-(untracked frames keep the tracker's mesh)."""
+(untracked frames keep the tracker's mesh).
+
+--workers N corrects one take per task on a local Dask cluster of N single-threaded
+workers (--scheduler ADDRESS: an existing cluster); the results are identical."""
 
 
 def add_arguments(p):
@@ -19,14 +22,22 @@ def add_arguments(p):
     p.add_argument("--subjects", default=None, help="comma-separated subjects or patterns")
     p.add_argument("--takes", default=None, help="take names or patterns (default: all)")
     p.add_argument("--overwrite", action="store_true", help="replace existing corrected output of this name")
+    from liplab.parallel import add_arguments as add_parallel
+
+    add_parallel(p)
 
 
 def run(args) -> int:
     from liplab.correction import correct
     from liplab.log import log
 
+    executor = None
+    if args.workers is not None or args.scheduler is not None:
+        from liplab.parallel import Executor
+
+        executor = Executor(args.workers, args.scheduler)
     for r in correct(args.target, model_path=args.model, subjects=args.subjects, takes=args.takes, name=args.name,
-                     overwrite=args.overwrite):
+                     overwrite=args.overwrite, executor=executor):
         log(f"{r['subject']}/{r['take']}: corrected {r['corrected']}/{r['frames']} frames "
             f"(mean OOD score {r['ood_mean']:.2f}); wrote {r['path']}")
     return 0

@@ -23,7 +23,11 @@ and not written (exit status 2, the other takes are written).
 
 Landmark sources: synthetic (default; the landmarks stored in the take, e.g. the
 synthetic detector emulation or landmarks you imported) or dlib (detect them in
-the camera's frames; needs `pip install -e '.[dlib]'`)."""
+the camera's frames; needs `pip install -e '.[dlib]'`).
+
+--workers N runs the identities (one task per subject) and then the takes (one task
+per take) on a local Dask cluster of N single-threaded workers (--scheduler ADDRESS:
+an existing cluster); the results are identical to the in-process run."""
 
 
 def add_arguments(p):
@@ -41,6 +45,9 @@ def add_arguments(p):
                         "as an outlier (default 1.5, for precise detectors; use 4-6 for dlib on real footage)")
     p.add_argument("--identity-frames", type=int, default=0, metavar="N",
                    help="also fit the identity to the first N frames of every take (default: 0)")
+    from liplab.parallel import add_arguments as add_parallel
+
+    add_parallel(p)
 
 
 def _split(text):
@@ -63,9 +70,15 @@ def run(args) -> int:
         if not args.robust_scale > 0:
             raise InputError("--robust-scale must be a positive number")
         settings.robust_scale = float(args.robust_scale)
+    executor = None
+    if args.workers is not None or args.scheduler is not None:
+        from liplab.parallel import Executor
+
+        executor = Executor(args.workers, args.scheduler)
     summary = track_dataset(args.dataset, subjects=_split(args.subjects), takes=_split(args.takes),
                             overwrite=args.overwrite, landmarks=args.landmarks, camera=args.camera,
-                            model=args.model, settings=settings, identity_frames=args.identity_frames)
+                            model=args.model, settings=settings, identity_frames=args.identity_frames,
+                            executor=executor)
     for line in summary.lines:
         log(line)
     frames = sum(r.frames for r in summary.results)

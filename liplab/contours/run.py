@@ -335,8 +335,11 @@ def detect_take(root: str, models: str, subject: str, take_name: str, camera: st
 
 def detect_dataset(root, models, *, subjects: str | None = None, takes: str | None = None, camera: str = "mono",
                    overwrite: bool = False, condition: str | None = None, workers: int | None = None,
-                   scheduler: str | None = None) -> DetectSummary:
-    """Run the detectors of each take's condition (or ``condition``) on the selected takes."""
+                   scheduler: str | None = None, executor=None) -> DetectSummary:
+    """Run the detectors of each take's condition (or ``condition``) on the selected takes.
+
+    ``executor``: an open or closed :class:`liplab.parallel.Executor` to use instead of one made from
+    ``workers``/``scheduler`` (e.g. one cluster shared by several stages)."""
     from liplab.dataset.select import select_takes
     from liplab.parallel import Executor, Task
 
@@ -359,7 +362,7 @@ def detect_dataset(root, models, *, subjects: str | None = None, takes: str | No
         todo.append(Task(detect_take, (str(ds.root), str(Path(models).resolve()), sub.name, t, camera, condition,
                                        overwrite), f"{sub.name}/{t}"))
     summary = DetectSummary()
-    with Executor(workers, scheduler) as ex:
+    with (executor or Executor(workers, scheduler)) as ex:
         for res in ex.run(todo, desc="contours detect"):
             summary.takes.append(res)
             s, t, cond, n, failed, secs = res

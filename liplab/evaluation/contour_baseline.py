@@ -27,7 +27,7 @@ import numpy as np
 from scipy.optimize import lsq_linear
 
 from liplab.correction import (SubjectContext, _apply, _invert_similarity, canonical_tracker, canonical_truth,
-                               read_contour_maps)
+                               face_mask, read_contour_maps)
 from liplab.errors import InputError
 from liplab.features import contour_samples, search_contours
 from liplab.log import progress
@@ -63,12 +63,23 @@ def personal_blendshapes(ctx: SubjectContext, train_takes: list, *, k: int = N_L
     ref = _apply(_invert_similarity(ctx.model_to_world), ctx.H_ref_hat[None])[0]
     X = (H[:, mouth] - ref[mouth]).reshape(len(H), -1)
     idx = farthest_point_selection(X, k)
-    fmask = m.face_mask
+    fmask = face_mask(m)
     # deformation transfer: the HQ shape's gradients relative to the HQ reference, applied to C_0
     layers = correction_layer(np.broadcast_to(ref, H[idx].shape), H[idx], m.faces, fmask)
     rec = Reconstructor(ctx.C0, m.faces, fmask)
     X0 = rec.reconstruct(np.broadcast_to(ctx.C0, H[idx].shape).copy(), layers)
-    return X0 - ctx.C0[None]
+    # keep what the generic blendshapes cannot explain: each personal shape becomes a corrective on
+    # top of its best generic approximation, so generic and personal weights do not double count
+    # (fitted over the whole mesh: outside the mask the personal shape does not move, and a generic
+    # shape that moves the chin there must not be compensated by the corrective)
+    A = m.blendshapes.reshape(len(m.blendshapes), -1).T
+    Q, R = np.linalg.qr(A)
+    out = np.empty_like(X0)
+    for j in range(len(X0)):          # 30 small bounded least-squares problems
+        d = (X0[j] - ctx.C0).ravel()
+        w = lsq_linear(R, Q.T @ d, bounds=(0.0, 1.0), method="bvls").x
+        out[j] = (d - A @ w).reshape(-1, 3)
+    return out
 
 
 def _projection_jacobian(cam, Xw: np.ndarray) -> np.ndarray:
@@ -91,7 +102,7 @@ class ContourBaseline:
     """Per-subject fitter of the extended model (generic + personal blendshapes, contour terms)."""
 
     def __init__(self, ctx: SubjectContext, lip_shapes: np.ndarray, *, iterations: int = 3,
-                 contour_weight: float = 1.0, inner_weight: float | None = None, prior: float = 1.0,
+                 contour_weight: float = 1.0, inner_weight: float | None = None, prior: float = 30.0,
                  stay: float = 4.0, temporal: float = 4.0, fix_generic: bool = True,
                  n_contour: int = 36, sectors: int = 24):
         m = ctx.model

@@ -83,10 +83,13 @@ def dataset_key(ds) -> str:
 class Experiment:
     """Trains (or reuses) models and corrects test takes on one dataset, with cached per-take features."""
 
-    def __init__(self, ds, *, models_dir: Path | None = None, force: bool = False):
+    def __init__(self, ds, *, models_dir: Path | None = None, force: bool = False, executor=None):
+        """``executor``: a :class:`liplab.parallel.Executor`; on a cluster, the protocols evaluate one
+        take per task and the λ/σ cross-validation runs its (fold, σ) pairs as tasks."""
         from liplab.correction import load_face_model
 
         self.ds = ds
+        self.executor = executor
         self.model = load_face_model(ds.root)
         self.models_dir = Path(models_dir or ds.root / "models")
         self.models_dir.mkdir(exist_ok=True)
@@ -147,7 +150,7 @@ class Experiment:
                 pass
         data = [d for s in spec.subjects for d in self.train_data(s, spec.feature_set, spec.rotation_compensation)]
         cm = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation)
-        cm.fit(data, self.model, self._extractor(spec.feature_set, spec.rotation_compensation))
+        cm.fit(data, self.model, self._extractor(spec.feature_set, spec.rotation_compensation), executor=self.executor)
         cm.save(path, overwrite=True, extra_meta={"cache_key": key, "spec": asdict(spec), "dataset": str(self.ds.root)})
         if cm.cv_ is not None:
             cm.cv_.to_csv(self.models_dir / f"{spec.name}_cv.csv", index=False)

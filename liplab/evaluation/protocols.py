@@ -99,6 +99,10 @@ def method_meshes(exp: Experiment, subject: str, take: str, methods: list[str], 
 
 
 def collect_errors(exp, pairs, methods, specs, *, surface=True) -> pd.DataFrame:
+    # one task per take when the experiment has a cluster (None in-process)
+    frames = cluster_errors(exp, [(s, t, methods, {}, {}) for s, t in pairs], specs, surface=surface, write=True)
+    if frames is not None:
+        return pd.concat(frames, ignore_index=True)
     frames = []
     for s, t in pairs:
         frames.append(frame_errors(exp, s, t, method_meshes(exp, s, t, methods, specs), surface=surface))
@@ -216,8 +220,10 @@ def run_features(proto, ds, exp, *, cv: bool):
     subjects = proto.get("test_subjects", list(subs))
     _check_subjects(ds, subjects, "test subjects")
     pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
-    frames = []
-    for s, tk in pairs:
+    # one task per take when the experiment has a cluster (None in-process: the loop below)
+    done = cluster_errors(exp, [(s, tk, ["base"], {f: specs[f] for f in fsets}, {}) for s, tk in pairs], {})
+    frames = [] if done is None else done
+    for s, tk in (pairs if done is None else []):
         meshes = {"base": ds.subject(s).take(tk).read_mesh("Coarse").astype(np.float64)}
         for f in fsets:
             meshes[f] = exp.corrected(specs[f], s, tk)
@@ -242,8 +248,11 @@ def run_affine_vs_rbf(proto, ds, exp):
     cvt = pd.DataFrame([r for r in rows if r])
     subjects = proto.get("test_subjects", list(subs))
     pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
-    frames = []
-    for s, tk in pairs:
+    # one task per take when the experiment has a cluster (None in-process: the loop below)
+    done = cluster_errors(exp, [(s, tk, ["base"], {r: specs[r] for r in ("affine", "rbf")}, {}) for s, tk in pairs],
+                          {})
+    frames = [] if done is None else done
+    for s, tk in (pairs if done is None else []):
         meshes = {"base": ds.subject(s).take(tk).read_mesh("Coarse").astype(np.float64)}
         for r in ("affine", "rbf"):
             meshes[r] = exp.corrected(specs[r], s, tk)
@@ -292,8 +301,11 @@ def run_outdoor(proto, ds, exp):
             groups += [(s, t, "unseen studio") for t in ds.subject(s).takes() if t.startswith("test_")]
     if not groups:
         raise InputError("the dataset has none of the protocol's outdoor or unseen-subject takes")
-    frames = []
-    for s, tk, g in groups:
+    # one task per take when the experiment has a cluster (None in-process: the loop below)
+    done = cluster_errors(exp, [(s, tk, ["base", "ms", "gr"] + (["ps"] if f"ps:{s}" in specs else []), {},
+                                 {"group": f"{g}: {s}"}) for s, tk, g in groups], specs, write=True)
+    frames = [] if done is None else done
+    for s, tk, g in (groups if done is None else []):
         methods = ["base", "ms", "gr"] + (["ps"] if f"ps:{s}" in specs else [])
         e = frame_errors(exp, s, tk, method_meshes(exp, s, tk, methods, specs))
         e["group"] = f"{g}: {s}"
@@ -394,3 +406,98 @@ def run_synth(proto, ds, exp):
 
 RUNNERS["synth"] = run_synth
 KNOWN_KEYS.add("max_frames")
+
+
+def run_front_end(proto, ds, exp):
+    """Inpainting quality, contour F-measures and the coarse tracker's error (reports/front_end.md)."""
+    from liplab.contours.run import evaluate_dataset as contours_eval, rows_markdown
+    from liplab.inpaint import report as inpaint_report
+    from liplab.tracking import report as tracking_report
+
+    models = ds.root / proto.get("detectors", "detectors")
+    parts, tables = [], []
+    md_i, df_i = inpaint_report(ds.root, step=int(proto.get("inpaint_step", 1)))
+    parts += ["## Tattoo inpainting (§3.2.1)", "", md_i]
+    tables.append(df_i.assign(section="inpainting"))
+    tol = float(proto.get("tolerance_px", 2.0))
+    if (models / "detectors.json").exists():
+        rows = contours_eval(ds.root, models, tol_px=tol, max_frames=proto.get("contour_frames"))
+        parts += ["## Lip contours (§3.2.2)", "",
+                  rows_markdown(rows, tol_px=tol, command=f"liplab contours evaluate {ds.root} --models {models}")]
+        tables.append(pd.DataFrame(rows).assign(section="contours"))
+    else:
+        parts += ["## Lip contours (§3.2.2)", "", f"No trained detectors at {models}: run `liplab contours train`."]
+    md_t, df_t = tracking_report(ds.root)
+    parts += ["## Coarse monocular tracker (§3.2)", "", md_t]
+    tables.append(df_t.assign(section="tracking"))
+    return "\n".join(parts), pd.concat(tables, ignore_index=True), None
+
+
+RUNNERS["front_end"] = run_front_end
+KNOWN_KEYS.update({"detectors", "inpaint_step", "tolerance_px", "contour_frames"})
+
+
+# --------------------------------------------------------------------- per-take tasks (executor)
+def take_errors_task(root: str, models_dir: str, subject: str, take: str, methods: list, specs: dict, extra: dict,
+                     columns: dict, surface: bool, write: bool) -> pd.DataFrame:
+    """Worker task: per-frame errors of one take (a small DataFrame), exactly as in-process.
+
+    Meshes: :func:`method_meshes` of ``methods`` (writing corrected meshes into the take when
+    ``write``), then ``extra`` (label -> ModelSpec, not written); ``columns`` are added as constants.
+    Models come from the cache in ``models_dir`` (the coordinator trains them first).
+    """
+    from liplab.dataset import Dataset
+
+    exp = Experiment(Dataset.open(root), models_dir=Path(models_dir))
+    meshes = method_meshes(exp, subject, take, methods, specs, write=write)
+    for label, spec in extra.items():
+        meshes[label] = exp.corrected(spec, subject, take)
+    e = frame_errors(exp, subject, take, meshes, surface=surface)
+    for k, v in columns.items():
+        e[k] = v
+    return e
+
+
+def _models_used(jobs, specs: dict) -> dict:
+    """The ModelSpecs :func:`method_meshes` and the extra meshes of ``jobs`` will use (by name)."""
+    used = {}
+    for s, _t, methods, extra, _c in jobs:
+        for m in methods:
+            if m == "ps":
+                spec = specs.get(f"ps:{s}")
+            elif m == "ms":
+                spec = specs.get("ms")
+            elif m == "gr":
+                ms = specs.get("ms")
+                spec = specs.get(f"gr:{s}", ms if ms is not None and s not in ms.subjects else None)
+            else:
+                spec = None
+            if spec is not None:
+                used[spec.name] = spec
+        for spec in extra.values():
+            used[spec.name] = spec
+    return used
+
+
+def cluster_errors(exp, jobs, specs: dict, *, surface: bool = False, write: bool = False) -> list | None:
+    """Per-frame error tables of ``jobs`` [(subject, take, methods, extra, columns)], one
+    :func:`take_errors_task` per take on ``exp.executor``; None when the experiment has no cluster.
+
+    Every model the tasks need is trained (or loaded) here first, so the workers only load them from
+    the model cache and no two workers train the same model.
+    """
+    from liplab.parallel import Task
+
+    ex = getattr(exp, "executor", None)
+    if ex is None or not ex.distributed:
+        return None
+    with ex:
+        for spec in _models_used(jobs, specs).values():
+            exp.get_model(spec)
+        tasks = []
+        for s, t, methods, extra, columns in jobs:
+            n = exp.ds.subject(s).take(t).num_frames
+            tasks.append(Task(take_errors_task, (str(exp.ds.root), str(Path(exp.models_dir).resolve()), s, t,
+                                                 list(methods), dict(specs), dict(extra), dict(columns), surface,
+                                                 write), f"{s}/{t} frames 0-{max(n - 1, 0)}"))
+        return ex.run(tasks, desc="evaluate")

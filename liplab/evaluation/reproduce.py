@@ -75,12 +75,34 @@ class StageRunner:
         log(f"stage {st.name}: done in {dt:.1f} s")
 
 
-def _cli(*argv):
+def _accepts(argv: list[str], option: str) -> bool:
+    """Whether the (sub)command named by ``argv`` has ``option`` (stages gain --workers as they
+    become parallel); follows nested subcommands such as `contours detect`."""
+    import argparse
+
+    from liplab.cli import build_parser
+
+    parser = build_parser()
+    for tok in argv:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs or tok not in subs[0].choices:
+            break
+        parser = subs[0].choices[tok]
+    return any(option in a.option_strings for a in parser._actions)
+
+
+def _cli(*argv, parallel: list[str] | None = None):
     from liplab.cli import main
 
-    code = main([str(a) for a in argv])
+    argv = [str(a) for a in argv]
+    if parallel and _accepts(argv, parallel[0]):
+        argv += parallel
+    try:
+        code = main(argv)
+    except SystemExit as exc:          # argparse refused the arguments
+        code = exc.code if isinstance(exc.code, int) else 2
     if code != 0:
-        raise InputError(f"`liplab {' '.join(map(str, argv))}` failed with exit code {code}")
+        raise InputError(f"`liplab {' '.join(argv)}` failed with exit code {code}")
 
 
 def stages(dataset: Path, reports: Path, *, profile: str, recipe: Path, workers: int | None,
@@ -89,18 +111,18 @@ def stages(dataset: Path, reports: Path, *, profile: str, recipe: Path, workers:
     out = []
     if generate:
         out.append(Stage("synth", lambda: _cli("synth", recipe, "--out", dataset, "--profile", profile, "--overwrite",
-                                               *par),
+                                               parallel=par),
                          ("synth", "dataset"), {"profile": profile, "recipe": Path(recipe).read_text()},
                          what="generate the synthetic dataset"))
     base = ("synth",) if generate else ()
     out += [
-        Stage("inpaint", lambda: _cli("inpaint", dataset, "--overwrite", *par), ("inpaint", "dataset"), deps=base,
+        Stage("inpaint", lambda: _cli("inpaint", dataset, "--overwrite", parallel=par), ("inpaint", "dataset"), deps=base,
               what="geometry-guided tattoo inpainting"),
         Stage("contours", lambda: (_cli("contours", "train", dataset, "--out", dataset / "detectors", "--overwrite"),
                                    _cli("contours", "detect", dataset, "--models", dataset / "detectors",
-                                        "--overwrite", *par)),
+                                        "--overwrite", parallel=par)),
               ("contours", "dataset"), deps=("inpaint",), what="train and run the boosted lip-contour detectors"),
-        Stage("track", lambda: _cli("track", dataset, "--overwrite", *par), ("tracking", "dataset"), deps=base,
+        Stage("track", lambda: _cli("track", dataset, "--overwrite", parallel=par), ("tracking", "dataset"), deps=base,
               what="coarse monocular tracking"),
         Stage("correspond", lambda: _cli("correspond", dataset, "--overwrite"),
               ("geometry", "correction.py"), deps=("track",), what="dense tracker↔HQ correspondence (§4.1)"),

@@ -178,7 +178,9 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
             cats = ["neutral"]
             poses = np.eye(4)[None]
         else:
-            C, cats = pf.performance(spec.families, spec.n_frames, rng_perf)
+            # test and outdoor takes are short mixtures: one or two key poses per phenomenon
+            pace = {} if spec.kind == "train" else {"poses": (1, 3), "hold": (3, 7), "trans": (4, 7)}
+            C, cats = pf.performance(spec.families, spec.n_frames, rng_perf, **pace)
             poses = pf.head_motion(len(C), _rng(rec, *spec.seed, 1), rot_deg=float(cond.get("head_rot_deg", 4.0)),
                                    trans_cm=float(cond.get("head_trans_cm", 0.8)))
     n = len(C)

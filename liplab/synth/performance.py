@@ -133,7 +133,9 @@ def speech_curve(n_frames: int, rng: np.random.Generator) -> np.ndarray:
     return np.clip(C, 0, 1)
 
 
-def performance(families: list[str], n_frames: int, rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
+def performance(families: list[str], n_frames: int, rng: np.random.Generator, *,
+                poses: tuple[int, int] = (2, 4), hold: tuple[int, int] = (5, 12),
+                trans: tuple[int, int] = (5, 10)) -> tuple[np.ndarray, list[str]]:
     """Control curves (n_frames, N_CONTROLS) and per-frame categories for a take.
 
     The take cycles through ``families``; each contributes key poses (or a viseme sequence for
@@ -152,12 +154,12 @@ def performance(families: list[str], n_frames: int, rng: np.random.Generator) ->
         fam = families[k % len(families)]
         k += 1
         if fam == "speech":
-            seg = speech_curve(int(rng.integers(24, 48)), rng)
+            seg = speech_curve(int(rng.integers(12, 24) * poses[1] // 2), rng)
             seg = np.concatenate([keyframe_curve([neutral, seg[0]], rng, hold=(1, 2)), seg,
                                   keyframe_curve([seg[-1], neutral], rng, hold=(1, 2))])
         else:
-            poses = [neutral] + [sample_pose(fam, rng) for _ in range(int(rng.integers(2, 4)))] + [neutral]
-            seg = keyframe_curve(poses, rng)
+            keys = [neutral] + [sample_pose(fam, rng) for _ in range(int(rng.integers(*poses)))] + [neutral]
+            seg = keyframe_curve(keys, rng, hold=hold, trans=trans)
         parts.append(seg)
         fam_of += [fam] * len(seg)
         total += len(seg)

@@ -151,8 +151,9 @@ def take_plan(rec: Recipe) -> list[TakeSpec]:
     plan = []
     sz = rec.sizes
     out_light = rec.conditions["outdoor"].get("lighting", ["outdoor_sun"])
-    test_mix = [["rolling", "speech", "pucker", "neutral"], ["sticky", "smile", "press", "speech", "rolling"],
-                ["pucker", "mixed", "speech", "sticky"], ["rolling", "press", "speech", "smile"]]
+    # test takes: every hard phenomenon appears in every subject's test set, next to easy frames
+    test_mix = [["rolling", "pucker", "speech"], ["sticky", "pucker", "rolling", "neutral"],
+                ["speech", "smile", "rolling", "sticky"], ["pucker", "press", "speech", "sticky"]]
     for si, (name, sub) in enumerate(rec.subjects.items()):
         plan.append(TakeSpec(name, "reference", "reference", [], 1, "studio", sub.lighting, (si, 0)))
         if sub.train:

@@ -55,7 +55,11 @@ DEFAULT_LABEL_ALBEDO: dict[int, tuple[float, float, float]] = {
 
 
 def _nthreads() -> int:
-    # Open3D's "automatic" thread count oversubscribes small machines; use the cores we may run on.
+    # Open3D's "automatic" thread count oversubscribes small machines; use the cores we may run on,
+    # or LIPLAB_NUM_THREADS when set (Dask workers of liplab.parallel run single-threaded).
+    env = os.environ.get("LIPLAB_NUM_THREADS", "").strip()
+    if env.isdigit() and int(env) >= 1:
+        return int(env)
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 

@@ -20,6 +20,8 @@ A frame that could not be tracked keeps the previous tracked frame's shape, pose
 
 from __future__ import annotations
 
+import functools
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +33,7 @@ from liplab.tracking.landmarks import LandmarkSource, get_source
 from liplab.tracking.model import FaceModel
 
 __all__ = ["REFERENCE_TAKE", "subject_identity", "track_take", "write_track", "track_dataset", "TakeResult",
-           "TrackSummary"]
+           "TrackSummary", "identity_task", "track_take_task"]
 
 REFERENCE_TAKE = "reference"
 IDENTITY_GROUP = "tracker"
@@ -170,18 +172,25 @@ def _select(names: list[str], wanted: list[str] | None, what: str, where: str) -
 def track_dataset(root, *, subjects: list[str] | None = None, takes: list[str] | None = None,
                   overwrite: bool = False, landmarks: str | LandmarkSource = "synthetic", camera: str = "mono",
                   model: FaceModel | str | None = None, settings: TrackerSettings | None = None,
-                  identity_frames: int = 0) -> TrackSummary:
+                  identity_frames: int = 0, executor=None) -> TrackSummary:
     """Track the selected takes of a dataset and write the results.
 
     Everything is checked first (subjects, takes, reference captures, existing Coarse meshes,
     the model), so a refusal writes nothing. A take in which no frame can be tracked (e.g. no
     face in any frame) is not written and is listed in ``summary.failed`` with its reason; the
     other takes are still tracked and written.
+
+    ``executor`` (:class:`liplab.parallel.Executor` on a cluster): the identities are fitted first,
+    one task per subject (each writes its subject.usda under the subject folder's lock), then
+    every take is tracked as its own task (:func:`track_take_task`, longest takes first). A task
+    that still fails after its retries is listed in ``summary.failed`` with its take and frame
+    range; the other takes finish. Results are identical to the in-process run.
     """
     from liplab.dataset import Dataset
     from liplab.log import progress
 
     st = settings or TrackerSettings()
+    model_arg = model                 # what the workers load (a path, None, or the model itself)
     ds = Dataset.open(root)
     if model is None:
         model = FaceModel.for_dataset(ds.root)
@@ -211,6 +220,10 @@ def track_dataset(root, *, subjects: list[str] | None = None, takes: list[str] |
         if done:
             raise InputError(f"{len(done)} take(s) already have a Coarse tracker mesh ({', '.join(done[:4])}"
                              f"{' ...' if len(done) > 4 else ''}); use --overwrite to replace them")
+    if executor is not None and executor.distributed:
+        task_model = str(Path(model_arg).resolve()) if isinstance(model_arg, (str, os.PathLike)) else model_arg
+        return _track_on_executor(executor, ds, plan, model, task_model, landmarks, camera, st, identity_frames,
+                                  overwrite)
     out = TrackSummary()
     results, lines, failed = out.results, out.lines, out.failed
     identities: dict[str, Identity] = {}
@@ -241,4 +254,125 @@ def track_dataset(root, *, subjects: list[str] | None = None, takes: list[str] |
                      f"{tr.reasons[first[0]]})")
         lines.append(f"{path}: /Take/{COARSE} ({F} frames, {model.n_vertices} vertices, pose, weights, tracked) "
                      f"at {res.fps:.0f} frames/s{extra}")
+    return out
+
+
+# ------------------------------------------------------------------------------ tasks (executor)
+def _identity_line(subj, ident: dict) -> str:
+    return (f"{subj.dir / 'subject.usda'}: /Subject/{IDENTITY_GROUP} identity (alpha, scale "
+            f"{ident['scale']:.4g} cm/unit) fitted on {ident['frames']} frame(s), median landmark "
+            f"distance {ident['residual']:.2f}% of the inter-ocular distance")
+
+
+def _take_line(r: dict, n_vertices: int) -> str:
+    extra = ""
+    if r["untracked"]:
+        reasons = r["reasons"]
+        first = sorted(reasons)[:5]
+        extra = (f"; {r['untracked']} untracked frame(s) hold the previous shape "
+                 f"(frames {', '.join(map(str, first))}{' ...' if r['untracked'] > 5 else ''}: "
+                 f"{reasons[first[0]]})")
+    return (f"{r['path']}: /Take/{COARSE} ({r['frames']} frames, {n_vertices} vertices, pose, weights, tracked) "
+            f"at {r['fps']:.0f} frames/s{extra}")
+
+
+def _task_model(root: str, model) -> FaceModel:
+    """The tracker model of a task: ``model`` itself, or loaded (once per worker process) from a file
+    or the dataset's ``tracker/model.npz`` (None)."""
+    if isinstance(model, FaceModel):
+        return model
+    path = Path(root) / "tracker" / "model.npz" if model is None else Path(model)
+    if model is None and not path.is_file():
+        return FaceModel.for_dataset(root)          # its error message
+    st = path.stat()
+    return _load_model_cached(str(path), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=4)
+def _load_model_cached(path: str, _mtime_ns: int, _size: int) -> FaceModel:
+    return FaceModel.load(path)
+
+
+def identity_task(root: str, subject: str, model, landmarks, camera: str, settings: TrackerSettings,
+                  identity_frames: int) -> dict:
+    """Worker task: fit (or reuse) one subject's identity; written once to its subject.usda (under the
+    subject folder's lock). ``model``: a FaceModel, a model file or None (the dataset's). Returns the
+    identity as small arrays and whether it was fitted now."""
+    from liplab.dataset import Dataset
+
+    subj = Dataset.open(root).subject(subject)
+    ident, fitted = subject_identity(subj, _task_model(root, model), get_source(landmarks), camera, settings,
+                                     identity_frames=identity_frames)
+    return {"subject": subject, "alpha": np.asarray(ident.alpha, np.float64), "scale": float(ident.scale),
+            "residual": float(ident.residual), "frames": int(ident.frames), "fitted": bool(fitted)}
+
+
+def track_take_task(root: str, subject: str, take: str, model, landmarks, camera: str, settings: TrackerSettings,
+                    identity: dict, overwrite: bool) -> dict:
+    """Worker task: track one take with a fixed identity (from :func:`identity_task`) and write it
+    atomically (:func:`write_track`). A take with no trackable frame is not written: the result then
+    holds ``failed`` (its reason), as :func:`track_dataset` reports it in-process."""
+    from liplab.dataset import Dataset
+
+    m = _task_model(root, model)
+    source = get_source(landmarks)
+    tk = Dataset.open(root).subject(subject).take(take)
+    ident = Identity(alpha=np.asarray(identity["alpha"], np.float64), scale=float(identity["scale"]),
+                     residual=float(identity["residual"]), frames=int(identity["frames"]))
+    try:
+        tr, lm = track_take(tk, m, ident, source, camera, settings)
+    except InputError as err:
+        return {"subject": subject, "take": take, "failed": str(err)}
+    path = write_track(tk, m, ident, tr, lm, source_name=source.name, settings=settings, overwrite=overwrite)
+    F = len(tr.tracked)
+    return {"subject": subject, "take": take, "path": str(path), "frames": F, "untracked": int(tr.n_untracked),
+            "fps": F / max(tr.seconds, 1e-9), "reasons": dict(tr.reasons)}
+
+
+def _track_on_executor(executor, ds, plan, model: FaceModel, task_model, landmarks, camera: str,
+                       st: TrackerSettings, identity_frames: int, overwrite: bool) -> TrackSummary:
+    from liplab.parallel import Task, remove_stale_temporaries
+
+    root = str(ds.root)
+    out = TrackSummary()
+    subjects = list(dict.fromkeys(subj.name for subj, _ in plan))
+    by_name = {subj.name: subj for subj, _ in plan}
+    with executor:
+        # the workers load the model themselves (no scattered data: a killed worker loses nothing)
+        m = task_model
+        tasks = []
+        for s in subjects:
+            n = by_name[s].take(REFERENCE_TAKE).num_frames
+            tasks.append(Task(identity_task, (root, s, m, landmarks, camera, st, identity_frames),
+                              f"{s}/{REFERENCE_TAKE} frames 0-{max(n - 1, 0)} (identity)"))
+        ids, id_failed = executor.run_collect(tasks, desc="track identity")
+        identities = {r["subject"]: r for r in ids if r is not None}
+        out.failed.extend(id_failed)
+        todo = [(subj, name, subj.take(name).num_frames) for subj, name in plan if subj.name in identities]
+        order = sorted(range(len(todo)), key=lambda i: -todo[i][2])   # longest takes first
+        tasks = [Task(track_take_task, (root, todo[i][0].name, todo[i][1], m, landmarks, camera, st,
+                                        identities[todo[i][0].name], overwrite),
+                      f"{todo[i][0].name}/{todo[i][1]} frames 0-{max(todo[i][2] - 1, 0)}") for i in order]
+        res, take_failed = executor.run_collect(tasks, desc="track")
+    for s in subjects:
+        remove_stale_temporaries(ds.root / s)         # left by a worker killed while writing
+    results = {(todo[i][0].name, todo[i][1]): r for i, r in zip(order, res) if r is not None}
+    seen = set()
+    for subj, name in plan:
+        if subj.name not in identities:
+            continue
+        if subj.name not in seen:
+            seen.add(subj.name)
+            if identities[subj.name]["fitted"]:
+                out.lines.append(_identity_line(subj, identities[subj.name]))
+        r = results.get((subj.name, name))
+        if r is None:
+            continue
+        if "failed" in r:
+            out.failed.append(f"{subj.name}/{name}: {r['failed']}")
+            continue
+        out.results.append(TakeResult(subj.name, name, Path(r["path"]), r["frames"], r["untracked"], r["fps"],
+                                      r["reasons"]))
+        out.lines.append(_take_line(r, model.n_vertices))
+    out.failed.extend(take_failed)
     return out
