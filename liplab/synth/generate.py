@@ -189,11 +189,13 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
     tattoo = bool(cond.get("tattoo", spec.condition == "studio")) and spec.kind != "reference"
     clean_tex, tattoo_tex = textures
     sensor = SENSORS["phone" if spec.condition == "outdoor" else "studio"]
-    # A real 68-point detector is off by a few percent of the inter-ocular distance (~210 px here):
-    # ~2 px of frame-to-frame jitter and a slowly drifting per-landmark bias of ~5 px (more outdoors).
-    detector = LandmarkDetector(_rng(rec, *spec.seed, 4), n, sigma_px=2.0 if spec.condition == "studio" else 3.0,
-                                drift_px=5.0 if spec.condition == "studio" else 7.0,
-                                dropout=0.0 if spec.condition == "studio" else 0.02)
+    # A real 68-point detector is off by 3-5% of the inter-ocular distance (~210 px here; normalized
+    # mean errors of good detectors on 300-W): ~2.5 px of frame-to-frame jitter and a slowly drifting
+    # per-landmark bias of up to ~8 px (more outdoors, on the smaller phone frames).
+    detector = LandmarkDetector(_rng(rec, *spec.seed, 4), n, sigma_px=2.5 if spec.condition == "studio" else 3.0,
+                                drift_px=8.0 if spec.condition == "studio" else 8.0,
+                                dropout=0.0 if spec.condition == "studio" else 0.02, mean_bias=0.2)
+    L3_neutral = fm.evaluate_points(ident, np.zeros((1, fm.N_CONTROLS)), world.landmark_params)[0]
     render_rng = _rng(rec, *spec.seed, 5)
     render_cams = list(cams) if (spec.kind == "reference" and rec.sizes["rig_images"]) else [MONO]
     H = np.empty((n, world.hq.n_vertices, 3), np.float32)
@@ -228,7 +230,8 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
                             _write_png(subject_dir / "truth" / "clean" / cam_name / stem, res.clean)
                 if cam_name == MONO:
                     with timer.stage("landmarks+contours"):
-                        landmarks[f] = detector.detect(f, cams[MONO].project(L3[k]), res.labels)
+                        neutral_px = cams[MONO].project(apply_pose(poses[f], L3_neutral))
+                        landmarks[f] = detector.detect(f, cams[MONO].project(L3[k]), res.labels, neutral_px)
                         cont = contours_from_labels(res.labels)
                         contour_labels[str(f)] = {kk: [np.round(p, 3).tolist() for p in v] for kk, v in cont.items()}
     with timer.stage("write"):
@@ -310,7 +313,10 @@ def _check_out(out: Path, overwrite: bool) -> None:
             if not overwrite:
                 raise InputError(f"{out} already holds a dataset (use --overwrite to replace it)")
     if not out.parent.exists():
-        raise InputError(f"output folder's parent does not exist: {out.parent}")
+        try:
+            out.parent.mkdir(parents=True)
+        except OSError as err:
+            raise InputError(f"cannot create {out.parent}: {err.strerror}") from None
 
 
 @functools.lru_cache(maxsize=2)

@@ -100,7 +100,7 @@ class LandmarkDetector:
     """
 
     def __init__(self, rng: np.random.Generator, n_frames: int, *, sigma_px: float = 0.8, drift_px: float = 1.2,
-                 dropout: float = 0.0):
+                 dropout: float = 0.0, mean_bias: float = 0.0):
         from scipy.ndimage import gaussian_filter1d
 
         self.rng = rng
@@ -110,16 +110,27 @@ class LandmarkDetector:
         drift /= max(np.abs(drift).max(), 1e-9)
         self.drift = drift * drift_px
         self.dropout = dropout
+        # Regression-based detectors are biased toward their mean shape on expressive faces: the
+        # detected mouth (48-67) and jaw (0-16) landmarks sit a fraction of the way back toward where
+        # they would be on the neutral face (a documented failure of cascaded-regression detectors).
+        self.bias = np.zeros(68)
+        self.bias[48:68] = mean_bias
+        self.bias[0:17] = 0.5 * mean_bias
 
-    def detect(self, frame: int, fixed_px: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    def detect(self, frame: int, fixed_px: np.ndarray, labels: np.ndarray,
+               neutral_px: np.ndarray | None = None) -> np.ndarray:
         """(68, 2) detected landmarks for one frame.
 
         Args:
             fixed_px: (68, 2) projections of the fixed semantic surface points (only 0-59 are used).
             labels: (H, W) label map of the frame (for the visible inner lip contour).
+            neutral_px: (68, 2) the same landmarks on the subject's neutral face under the frame's head
+                pose (for the mean-shape bias; the inner lip of the neutral is its closed contact line).
         """
         lm = np.array(fixed_px, dtype=np.float64)
         lm[60:68] = inner_lip_landmarks(labels, lm[48:60])
+        if neutral_px is not None and self.bias.any():
+            lm += self.bias[:, None] * (np.asarray(neutral_px, np.float64) - lm)
         lm = lm + self.drift[frame] + self.rng.normal(0, 1, (68, 2)) * self.sigma[:, None]
         if self.dropout > 0 and self.rng.random() < self.dropout:
             lm[:] = np.nan
