@@ -7,6 +7,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.liplab-installed
 PROFILE ?= default
+WORKERS ?= 2
 
 .PHONY: reproduce test test-slow test-dcc sysdeps venv clean
 
@@ -29,7 +30,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 reproduce: $(STAMP)
-	$(BIN)/liplab reproduce --profile $(PROFILE)
+	$(BIN)/liplab reproduce --profile $(PROFILE) --workers $(WORKERS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

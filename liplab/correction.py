@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from liplab.errors import InputError
 from liplab.features import (FEATURE_SETS, ContourSamples, ShapePCA, contour_distances, contour_samples,
@@ -342,7 +343,7 @@ class CorrectionModel:
     """
 
     def __init__(self, regressor: str = "rbf", feature_set: str = "combined", *, rotation_compensation: bool = False,
-                 sigmas=None, lambdas=None, prototype_stride: int = 10, n_folds: int | None = 5,
+                 sigmas=None, lambdas=None, prototype_stride=None, n_folds: int | None = 5,
                  clip_frames: int = 20):
         if regressor not in ("rbf", "affine"):
             raise InputError(f"unknown regressor '{regressor}'; use rbf or affine")
@@ -380,25 +381,36 @@ class CorrectionModel:
         X, Y, groups = X[ok], Y[ok], groups[ok]
         sig = regress.DEFAULT_SIGMAS if self.sigmas is None else np.atleast_1d(self.sigmas)
         lam = regress.DEFAULT_LAMBDAS if self.lambdas is None else np.atleast_1d(self.lambdas)
+        strides = regress.prototype_strides(len(X), self.prototype_stride) if self.regressor == "rbf" else [None]
         n_groups = len(np.unique(groups))
-        if (len(lam) > 1 or (self.regressor == "rbf" and len(sig) > 1)) and n_groups >= 2:
-            cv = regress.cross_validate_groups(X, Y, groups, sig, lam, model=self.regressor,
-                                               n_folds=min(self.n_folds or n_groups, n_groups),
-                                               prototype_stride=self.prototype_stride, executor=executor)
+        if (len(lam) > 1 or (self.regressor == "rbf" and len(sig) * len(strides) > 1)) and n_groups >= 2:
+            # the prototype spacing is cross-validated with λ and σ: the paper's every-10th-frame rule
+            # was made for ~3,300 training frames; smaller training sets want denser prototypes
+            tables = []
+            for stride in strides:
+                cv = regress.cross_validate_groups(X, Y, groups, sig, lam, model=self.regressor,
+                                                   n_folds=min(self.n_folds or n_groups, n_groups),
+                                                   prototype_stride=stride or 10, executor=executor)
+                tables.append(cv if stride is None else cv.assign(prototype_stride=stride))
+            cv = pd.concat(tables, ignore_index=True)
             best = regress.best_params(cv)
             self.cv_ = cv
         else:
             best = {"sigma": float(sig[0]), "lam": float(lam[0])}
+            if strides[0] is not None:
+                best["prototype_stride"] = strides[0]
             self.cv_ = None
         if self.regressor == "rbf":
-            self.reg_ = regress.RBFNetwork(sigma=best["sigma"], lam=best["lam"], prototype_stride=self.prototype_stride)
+            self.prototype_stride_ = int(best["prototype_stride"])
+            self.reg_ = regress.RBFNetwork(sigma=best["sigma"], lam=best["lam"], prototype_stride=self.prototype_stride_)
             self.reg_.fit(X, Y, groups=groups)
         else:
+            self.prototype_stride_ = 10
             self.reg_ = regress.AffineRegressor(lam=best["lam"])
             self.reg_.fit(X, Y)
             # keep every 10th training feature vector for the out-of-distribution score
-            self.ood_prototypes_ = (X[::self.prototype_stride] - self.reg_.mean_) / self.reg_.scale_ \
-                if hasattr(self.reg_, "mean_") else X[::self.prototype_stride]
+            self.ood_prototypes_ = (X[::10] - self.reg_.mean_) / self.reg_.scale_ if hasattr(self.reg_, "mean_") \
+                else X[::10]
         self.params_ = best
         self.topology_hash_ = model.topology_hash
         self.face_mask_ = face_mask(model)
@@ -427,7 +439,7 @@ class CorrectionModel:
             arrays["ood_prototypes"] = self.ood_prototypes_
         meta = {"kind": MODEL_KIND, "regressor": self.regressor, **self.extractor_.meta(),
                 "params": self.params_, "topology_hash": self.topology_hash_, "n_train": self.n_train_,
-                "train_groups": self.train_groups_, "prototype_stride": self.prototype_stride,
+                "train_groups": self.train_groups_, "prototype_stride": self.prototype_stride_,
                 **(extra_meta or {})}
         return save_model(path, arrays, meta, overwrite=overwrite)
 
@@ -444,6 +456,7 @@ class CorrectionModel:
         arrays, meta = load_model(path, expect=expect)
         self = cls(meta["regressor"], meta["feature_set"], rotation_compensation=meta["rotation_compensation"],
                    prototype_stride=int(meta["prototype_stride"]))
+        self.prototype_stride_ = int(meta["prototype_stride"])
         self.extractor_ = FeatureExtractor.from_arrays(arrays, meta)
         kind = regress.RBFNetwork if meta["regressor"] == "rbf" else regress.AffineRegressor
         self.reg_ = kind.from_arrays(arrays, prefix="reg_")
@@ -501,7 +514,7 @@ def collect(ds, pairs, fx: FeatureExtractor, model: FaceModel, *, with_layer: bo
 
 def train(dataset, *, subjects: str | None, takes: str | None = "train_*", regressor: str = "rbf",
           feature_set: str = "combined", rotation_compensation: bool = False, sigma=None, lam=None,
-          out: str | Path, overwrite: bool = False, executor=None) -> tuple[CorrectionModel, dict]:
+          prototype_stride=None, out: str | Path, overwrite: bool = False, executor=None) -> tuple[CorrectionModel, dict]:
     """Train a correction model on the chosen takes and save it (`liplab train`)."""
     from liplab.dataset.select import select_takes
 
@@ -511,7 +524,7 @@ def train(dataset, *, subjects: str | None, takes: str | None = "train_*", regre
     ds, pairs = select_takes(dataset, subjects=subjects, takes=takes, kinds=("train",))
     model = load_face_model(ds.root)
     cm = CorrectionModel(regressor, feature_set, rotation_compensation=rotation_compensation,
-                         sigmas=sigma, lambdas=lam)
+                         sigmas=sigma, lambdas=lam, prototype_stride=prototype_stride)
     fx = cm.make_extractor(model)
     data = collect(ds, pairs, fx, model)
     missing = [f"{d.subject}/{d.take}" for d in data if d.Y is None]

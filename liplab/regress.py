@@ -50,7 +50,7 @@ from liplab.errors import InputError, SolveError
 
 __all__ = [
     "RBFNetwork", "AffineRegressor", "sweep_rbf", "sweep_affine", "cross_validate_groups",
-    "best_params", "prototype_indices", "DEFAULT_SIGMAS", "DEFAULT_LAMBDAS",
+    "best_params", "prototype_indices", "prototype_strides", "DEFAULT_SIGMAS", "DEFAULT_LAMBDAS",
 ]
 
 #: σ grid for sweeps (RMS per-feature distance in standard deviations, see module docstring).
@@ -718,8 +718,31 @@ def _cv_on_executor(executor, K, X, groups, folds, sig, lambdas, prototype_strid
 
 def best_params(results) -> dict:
     """The grid point with the lowest ``val_error`` of a sweep / cross-validation DataFrame,
-    as a dict of its hyperparameters (``sigma`` and ``lam``, or just ``lam``)."""
+    as a dict of its hyperparameters (``sigma`` and ``lam``, or just ``lam``; ``prototype_stride``
+    when the table has that column)."""
     if len(results) == 0:
         raise InputError("hyperparameter sweep has no results")
     row = results.loc[results["val_error"].idxmin()]
-    return {k: float(row[k]) for k in ("sigma", "lam") if k in results.columns}
+    out = {k: float(row[k]) for k in ("sigma", "lam") if k in results.columns}
+    if "prototype_stride" in results.columns:
+        out["prototype_stride"] = int(row["prototype_stride"])
+    return out
+
+
+DEFAULT_PROTOTYPE_STRIDES = (10, 5, 2, 1)
+MAX_PROTOTYPES = 1200     # beyond this the (N, N) eigendecompositions of the sweep dominate training
+
+
+def prototype_strides(n_train: int, stride=None) -> list[int]:
+    """The prototype spacings to cross-validate for ``n_train`` training frames.
+
+    ``stride`` None: :data:`DEFAULT_PROTOTYPE_STRIDES` (the paper's every-10th-frame first), keeping
+    those with at most :data:`MAX_PROTOTYPES` prototypes (always at least the sparsest); an int or a
+    sequence of ints: exactly those."""
+    if stride is not None:
+        out = [int(s) for s in np.atleast_1d(stride)]
+        if not out or min(out) < 1:
+            raise InputError(f"prototype stride must be a positive integer, got {stride}")
+        return out
+    keep = [s for s in DEFAULT_PROTOTYPE_STRIDES if -(-n_train // s) <= MAX_PROTOTYPES]
+    return keep or [DEFAULT_PROTOTYPE_STRIDES[0]]

@@ -303,3 +303,22 @@ def test_dashboard_is_served(cluster2):
     assert link.startswith("http://127.0.0.1:")
     with urllib.request.urlopen(link, timeout=30) as r:
         assert r.status == 200
+
+
+def test_inpaint_on_two_workers_writes_identical_frames(quick_dataset, cluster2, tmp_path):
+    """Inpainting (one task per subject) writes the same PNG bytes as the in-process run."""
+    from liplab.dataset import Dataset
+    from liplab.inpaint import inpaint_dataset
+
+    out = {}
+    for key, ex in (("in-process", None), ("2 workers", cluster2)):
+        root = tmp_path / key.replace(" ", "_")
+        shutil.copytree(quick_dataset, root)
+        summary = inpaint_dataset(root, subjects=list(SUBJECTS), overwrite=True, executor=ex)
+        assert {s for s, *_ in summary.takes} == set(SUBJECTS) and summary.frames > 0
+        ds = Dataset.open(root)
+        takes = [(s, ds.subject(s).take(t)) for s in SUBJECTS for t in ds.subject(s).takes()]
+        out[key] = {f"{s}/{tk.name}/{p.name}": p.read_bytes() for s, tk in takes
+                    if "frameInpainted" in tk.asset_kinds("mono") for p in tk.assets("mono", "frameInpainted")}
+    assert out["in-process"].keys() == out["2 workers"].keys() and out["in-process"]
+    assert all(out["in-process"][k] == out["2 workers"][k] for k in out["in-process"]), "inpainted frames differ"

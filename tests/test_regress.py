@@ -344,3 +344,15 @@ def test_constant_feature_and_single_frame_do_not_blow_up():
     assert net.scale_[2] == 1.0 and np.isfinite(net.predict(X)).all()
     one = RBFNetwork().fit(X[:1], Y[:1])
     np.testing.assert_allclose(one.predict(X[:3]), np.repeat(Y[:1], 3, 0), rtol=1e-6)
+
+
+def test_prototype_stride_grid_caps_the_prototype_count():
+    from liplab.regress import MAX_PROTOTYPES, prototype_strides
+
+    assert prototype_strides(1120) == [10, 5, 2, 1]
+    assert prototype_strides(3300) == [10, 5]                   # 1,650 prototypes at stride 2: too many
+    assert all(-(-3300 // s) <= MAX_PROTOTYPES for s in prototype_strides(3300))
+    assert prototype_strides(10 ** 6) == [10]                  # always at least the paper's spacing
+    assert prototype_strides(50, 3) == [3] and prototype_strides(50, [4, 2]) == [4, 2]
+    with pytest.raises(InputError, match="positive integer"):
+        prototype_strides(50, 0)

@@ -17,6 +17,9 @@ def add_arguments(p):
     p.add_argument("--dataset", required=True, help="dataset folder (tracked, with contours and correspondence)")
     p.add_argument("--reports", type=Path, default=Path("reports"), help="output folder (default: reports/)")
     p.add_argument("--retrain", action="store_true", help="retrain models even when a cached model matches")
+    from liplab.parallel import add_arguments as add_parallel
+
+    add_parallel(p)      # --workers N: one take per task, the λ/σ cross-validation as (fold, σ) tasks
 
 
 def run(args) -> int:
@@ -24,10 +27,14 @@ def run(args) -> int:
     from liplab.evaluation.experiments import Experiment
     from liplab.evaluation.protocols import PROTOCOL_DIR, run as run_protocol
 
+    from liplab.parallel import Executor
+
     ds = Dataset.open(args.dataset)
-    exp = Experiment(ds, force=args.retrain)
+    executor = Executor(args.workers, args.scheduler)
     names = sorted(p.stem for p in PROTOCOL_DIR.glob("*.toml")) if args.protocol == "all" else [args.protocol]
-    for n in names:
-        path = run_protocol(n, ds, reports=args.reports, exp=exp)
-        print(path)
+    with executor:       # one cluster for every protocol (in-process by default: nothing started)
+        exp = Experiment(ds, force=args.retrain, executor=executor if executor.distributed else None)
+        for n in names:
+            path = run_protocol(n, ds, reports=args.reports, exp=exp)
+            print(path)
     return 0

@@ -26,13 +26,19 @@ def add_arguments(p):
     p.add_argument("--takes", default=None, help="comma-separated take names (default: every tattooed take)")
     p.add_argument("--camera", default="mono", help="camera whose frames are inpainted (default: mono)")
     p.add_argument("--overwrite", action="store_true", help="replace existing inpainted assets")
+    from liplab.parallel import add_arguments as add_parallel
+
+    add_parallel(p)      # --workers N: one task per subject on a local Dask cluster
 
 
 def run(args) -> int:
     from liplab.inpaint import inpaint_dataset
 
+    from liplab.parallel import Executor
+
     summary = inpaint_dataset(args.dataset, subjects=_csv(args.subjects), takes=_csv(args.takes),
-                              overwrite=args.overwrite, camera=args.camera)
+                              overwrite=args.overwrite, camera=args.camera,
+                              executor=Executor(args.workers, args.scheduler))
     skipped = f"; skipped {len(summary.skipped)} takes that are not tattooed" if summary.skipped else ""
     if not summary.takes:
         print(f"{args.dataset}: no tattooed takes to inpaint{skipped}")

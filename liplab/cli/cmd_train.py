@@ -24,6 +24,9 @@ def add_arguments(p):
                    help="measure contour distances in model space with the head rotation undone (beyond the paper)")
     p.add_argument("--sigma", type=float, nargs="*", default=None, help="RBF width(s) to try (default: a grid)")
     p.add_argument("--lam", type=float, nargs="*", default=None, help="ridge λ value(s) to try (default: a grid)")
+    p.add_argument("--prototype-stride", type=int, nargs="*", default=None,
+                   help="RBF prototype spacing(s) in training frames to try (default: 10 5 2 1, those giving at "
+                        "most 1,200 prototypes)")
     p.add_argument("--out", required=True, help="model file to write (.npz)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing model file")
 
@@ -34,7 +37,8 @@ def run(args) -> int:
 
     _, info = train(args.dataset, subjects=args.subjects, takes=args.takes, regressor=args.regressor,
                     feature_set=args.features, rotation_compensation=args.rotation_compensation,
-                    sigma=args.sigma, lam=args.lam, out=args.out, overwrite=args.overwrite)
+                    sigma=args.sigma, lam=args.lam, prototype_stride=args.prototype_stride, out=args.out,
+                    overwrite=args.overwrite)
     params = ", ".join(f"{k} = {v:g}" for k, v in info["params"].items())
     log(f"trained {args.regressor} on {info['frames']} frames of {info['takes']} takes, {info['features']} features "
         f"({params}); wrote {args.out}")

@@ -86,6 +86,8 @@ def error_curves(frames: pd.DataFrame, subject: str, take: str, methods: list[st
 def cv_surface(cv: pd.DataFrame, path: Path) -> Path:
     """λ/σ cross-validation surface (RMS layer error), log axes."""
     plt = _plt()
+    if "prototype_stride" in cv.columns:      # the λ/σ slice at the selected prototype spacing
+        cv = cv[cv["prototype_stride"] == cv.loc[cv["val_error"].idxmin(), "prototype_stride"]]
     piv = cv.pivot(index="lam", columns="sigma", values="val_error")
     Z = np.sqrt(piv.to_numpy())
     fig, ax = plt.subplots(figsize=(5, 4))

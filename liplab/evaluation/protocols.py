@@ -200,6 +200,7 @@ def _cv_rows(exp, spec: ModelSpec):
             "cv_rms": round(float(np.sqrt(best["val_error"])), 5),
             "cv_rms_std": round(float(0.5 * best.get("val_error_std", np.nan) / np.sqrt(best["val_error"])), 5),
             "sigma": float(best["sigma"]) if "sigma" in best else np.nan, "lam": float(best["lam"]),
+            "prototype_stride": int(best["prototype_stride"]) if "prototype_stride" in best else np.nan,
             "folds": int(best.get("n_folds", 0))}
 
 
@@ -274,14 +275,30 @@ def run_hyperparameters(proto, ds, exp):
     spec = ModelSpec(f"ms_rbf_{proto.get('features', 'combined')}", "rbf", proto.get("features", "combined"), subs)
     cv = exp.cv_table(spec).copy()
     cv["cv_rms"] = np.sqrt(cv["val_error"])
-    piv = cv.pivot(index="lam", columns="sigma", values="cv_rms").round(5)
     best = cv.loc[cv["val_error"].idxmin()]
-    md = [f"## λ/σ cross-validation grid (RBF, MS, {spec.feature_set} features): RMS layer error", "",
-          _md_table(piv.reset_index()), "",
-          f"Best: σ = {best['sigma']:g}, λ = {best['lam']:g} (RMS {np.sqrt(best['val_error']):.5f}). "
-          "σ is in units of the RMS per-feature distance between standardized feature vectors "
-          "(φ = exp(-|p-f|² / (M σ²))); λ multiplies the squared weight norm of a sum over frames.", "",
-          proto.get("paper_note", ""), "", "Figure: `hyperparameters.png`."]
+    md = []
+    stride_note = ""
+    if "prototype_stride" in cv.columns:
+        per = cv.loc[cv.groupby("prototype_stride")["val_error"].idxmin()].sort_values("prototype_stride",
+                                                                                       ascending=False)
+        per = per.assign(prototypes_per_clip_frames=[f"every {int(k)}th" if k > 1 else "every" for k in
+                                                     per["prototype_stride"]])
+        md += ["## Prototype spacing (best λ, σ for each)", "",
+               _md_table(per[["prototype_stride", "prototypes_per_clip_frames", "sigma", "lam", "cv_rms"]].round(5)),
+               ""]
+        stride_note = f", prototypes every {int(best['prototype_stride'])} training frame(s)"
+        grid = cv[cv["prototype_stride"] == best["prototype_stride"]]
+    else:
+        grid = cv
+    piv = grid.pivot(index="lam", columns="sigma", values="cv_rms").round(5)
+    md += [f"## λ/σ cross-validation grid (RBF, MS, {spec.feature_set} features{stride_note}): RMS layer error", "",
+           _md_table(piv.reset_index()), "",
+           f"Best: σ = {best['sigma']:g}, λ = {best['lam']:g}{stride_note} (RMS {np.sqrt(best['val_error']):.5f}). "
+           "σ is in units of the RMS per-feature distance between standardized feature vectors "
+           "(φ = exp(-|p-f|² / (M σ²))); λ multiplies the squared weight norm of a sum over frames. "
+           "The prototype spacing is cross-validated too: the paper's every-10th-frame rule was made for "
+           "~3,300 training frames.", "",
+           proto.get("paper_note", ""), "", "Figure: `hyperparameters.png`."]
     return "\n".join(md), cv, None
 
 

@@ -301,8 +301,13 @@ def inpaint_take(take, ref: Reference, *, camera: str = "mono", overwrite: bool 
 
 
 def inpaint_dataset(root: str | os.PathLike, *, subjects: list[str] | None = None, takes: list[str] | None = None,
-                    overwrite: bool = False, camera: str = "mono", params: InpaintParams | None = None) -> Summary:
-    """Inpaint every tattooed take of a dataset (or the selected subjects/takes); see the module doc."""
+                    overwrite: bool = False, camera: str = "mono", params: InpaintParams | None = None,
+                    executor=None) -> Summary:
+    """Inpaint every tattooed take of a dataset (or the selected subjects/takes); see the module doc.
+
+    ``executor`` (:class:`liplab.parallel.Executor` on a cluster): one task per subject (its lip
+    texture is built once, then its takes are inpainted); the frames are identical to the in-process run.
+    """
     from liplab.dataset import Dataset
 
     params = params or InpaintParams()
@@ -321,15 +326,38 @@ def inpaint_dataset(root: str | os.PathLike, *, subjects: list[str] | None = Non
                 if KIND in t.asset_kinds(camera):
                     raise InputError(f"take {sname}/{tname} already has {KIND} assets for camera {camera} "
                                      f"(use --overwrite to replace them)")
+    if executor is not None and executor.distributed:
+        from liplab.parallel import Task
+
+        tasks = [Task(inpaint_subject_task, (str(ds.root), sname, list(tnames), camera, overwrite, params),
+                      f"{sname} takes {', '.join(tnames)}") for sname, tnames in todo]
+        with executor:
+            for rows in executor.run(tasks, desc="inpaint"):
+                summary.takes.extend(rows)
+        return summary
     for sname, tnames in todo:
-        subj = ds.subject(sname)
-        ref = load_reference(subj, camera, params)
-        log(f"subject {sname}: lip texture {ref.texture.atlas.width}x{ref.texture.atlas.height} texels from take "
-            f"{ref.take} ({100 * ref.texture.coverage:.0f}% observed)")
-        for tname in tnames:
-            take = subj.take(tname)
-            n, secs = inpaint_take(take, ref, camera=camera, overwrite=overwrite, params=params)
-            summary.takes.append((sname, tname, n, secs))
-            log(f"wrote {n} inpainted frames to {take.default_asset_dir(camera, KIND)} "
-                f"({1000 * secs / max(n, 1):.0f} ms/frame)")
+        summary.takes.extend(_inpaint_subject(ds.subject(sname), tnames, camera, overwrite, params, True))
     return summary
+
+
+def _inpaint_subject(subj, tnames, camera, overwrite, params, show_progress) -> list[tuple[str, str, int, float]]:
+    ref = load_reference(subj, camera, params)
+    log(f"subject {subj.name}: lip texture {ref.texture.atlas.width}x{ref.texture.atlas.height} texels from take "
+        f"{ref.take} ({100 * ref.texture.coverage:.0f}% observed)")
+    rows = []
+    for tname in tnames:
+        take = subj.take(tname)
+        n, secs = inpaint_take(take, ref, camera=camera, overwrite=overwrite, params=params,
+                               show_progress=show_progress)
+        rows.append((subj.name, tname, n, secs))
+        log(f"wrote {n} inpainted frames to {take.default_asset_dir(camera, KIND)} "
+            f"({1000 * secs / max(n, 1):.0f} ms/frame)")
+    return rows
+
+
+def inpaint_subject_task(root: str, subject: str, takes: list[str], camera: str, overwrite: bool,
+                         params: InpaintParams) -> list[tuple[str, str, int, float]]:
+    """Worker task: one subject's lip texture, then its takes (each written atomically)."""
+    from liplab.dataset import Dataset
+
+    return _inpaint_subject(Dataset.open(root).subject(subject), takes, camera, overwrite, params, False)
