@@ -36,6 +36,7 @@ def run(args) -> int:
 
     reports = args.reports or (Path("reports") if args.profile == "default" and args.dataset is None
                                else Path("reports") / (args.profile if args.dataset is None else args.dataset.name))
-    readme = reproduce(dataset=args.dataset, profile=args.profile, reports=reports, workers=args.workers)
+    readme = reproduce(dataset=args.dataset, profile=args.profile, reports=reports, workers=args.workers,
+                       scheduler=args.scheduler)
     print(readme)
     return 0

@@ -29,16 +29,21 @@ def add_arguments(p):
                         "most 1,200 prototypes)")
     p.add_argument("--out", required=True, help="model file to write (.npz)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing model file")
+    from liplab.parallel import add_arguments as add_parallel
+
+    add_parallel(p)      # --workers N: the cross-validation's (fold, σ) pairs as tasks (the same table)
 
 
 def run(args) -> int:
     from liplab.correction import train
     from liplab.log import log
+    from liplab.parallel import Executor
 
-    _, info = train(args.dataset, subjects=args.subjects, takes=args.takes, regressor=args.regressor,
-                    feature_set=args.features, rotation_compensation=args.rotation_compensation,
-                    sigma=args.sigma, lam=args.lam, prototype_stride=args.prototype_stride, out=args.out,
-                    overwrite=args.overwrite)
+    with Executor(args.workers, args.scheduler) as executor:      # one cluster for every stride's sweep
+        _, info = train(args.dataset, subjects=args.subjects, takes=args.takes, regressor=args.regressor,
+                        feature_set=args.features, rotation_compensation=args.rotation_compensation,
+                        sigma=args.sigma, lam=args.lam, prototype_stride=args.prototype_stride, out=args.out,
+                        overwrite=args.overwrite, executor=executor)
     params = ", ".join(f"{k} = {v:g}" for k, v in info["params"].items())
     log(f"trained {args.regressor} on {info['frames']} frames of {info['takes']} takes, {info['features']} features "
         f"({params}); wrote {args.out}")

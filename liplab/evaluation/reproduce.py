@@ -105,9 +105,10 @@ def _cli(*argv, parallel: list[str] | None = None):
         raise InputError(f"`liplab {' '.join(argv)}` failed with exit code {code}")
 
 
-def stages(dataset: Path, reports: Path, *, profile: str, recipe: Path, workers: int | None,
+def stages(dataset: Path, reports: Path, *, profile: str, recipe: Path, scheduler: str | None,
            generate: bool) -> list[Stage]:
-    par = ["--workers", str(workers)] if workers else []
+    """The stages of the main job; ``scheduler``: address of the Dask cluster the parallel stages use."""
+    par = ["--scheduler", scheduler] if scheduler else []
     out = []
     if generate:
         out.append(Stage("synth", lambda: _cli("synth", recipe, "--out", dataset, "--profile", profile, "--overwrite",
@@ -212,7 +213,17 @@ def write_readme(reports: Path, runner: StageRunner, dataset: Path, wall: float,
 
 
 def reproduce(*, dataset: Path | None = None, profile: str = "default", reports: Path = Path("reports"),
-              workers: int | None = None) -> Path:
+              workers: int | None = None, scheduler: str | None = None) -> Path:
+    """Run every stage (cached ones are skipped). With ``workers`` (or ``scheduler``) one Dask
+    cluster serves all the parallel stages: its workers stay warm (imports, caches) between stages."""
+    from liplab.parallel import Executor
+
+    with Executor(workers, scheduler) as executor:
+        address = executor.client.scheduler.address if executor.distributed else None
+        return _reproduce(dataset, profile, reports, address)
+
+
+def _reproduce(dataset: Path | None, profile: str, reports: Path, scheduler: str | None) -> Path:
     t0 = time.perf_counter()
     generate = dataset is None
     dataset = Path(dataset or Path("datasets") / profile).absolute()
@@ -221,6 +232,6 @@ def reproduce(*, dataset: Path | None = None, profile: str = "default", reports:
     if not generate and not (dataset / "dataset.usda").exists():
         raise InputError(f"{dataset} is not a liplab dataset")
     runner = StageRunner(dataset.parent / f".{dataset.name}.stages" if generate else dataset / ".liplab-stages")
-    for st in stages(dataset, reports, profile=profile, recipe=RECIPE, workers=workers, generate=generate):
+    for st in stages(dataset, reports, profile=profile, recipe=RECIPE, scheduler=scheduler, generate=generate):
         runner.run(st)
     return write_readme(reports, runner, dataset, time.perf_counter() - t0, profile)
