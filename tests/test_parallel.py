@@ -310,11 +310,14 @@ def test_inpaint_on_two_workers_writes_identical_frames(quick_dataset, cluster2,
     from liplab.dataset import Dataset
     from liplab.inpaint import inpaint_dataset
 
-    out = {}
+    from liplab.inpaint.evaluate import evaluate
+
+    out, quality = {}, {}
     for key, ex in (("in-process", None), ("2 workers", cluster2)):
         root = tmp_path / key.replace(" ", "_")
         shutil.copytree(quick_dataset, root)
         summary = inpaint_dataset(root, subjects=list(SUBJECTS), overwrite=True, executor=ex)
+        quality[key] = evaluate(root, step=2, executor=ex)          # the front-end report's table, per take
         assert {s for s, *_ in summary.takes} == set(SUBJECTS) and summary.frames > 0
         ds = Dataset.open(root)
         takes = [(s, ds.subject(s).take(t)) for s in SUBJECTS for t in ds.subject(s).takes()]
@@ -322,3 +325,5 @@ def test_inpaint_on_two_workers_writes_identical_frames(quick_dataset, cluster2,
                     if "frameInpainted" in tk.asset_kinds("mono") for p in tk.assets("mono", "frameInpainted")}
     assert out["in-process"].keys() == out["2 workers"].keys() and out["in-process"]
     assert all(out["in-process"][k] == out["2 workers"][k] for k in out["in-process"]), "inpainted frames differ"
+    pd.testing.assert_frame_equal(quality["in-process"], quality["2 workers"], check_exact=True)
+    assert set(quality["2 workers"]["method"]) == {"raw", "telea", "ours"}

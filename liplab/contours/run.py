@@ -24,6 +24,8 @@ assets. A frame without landmarks gets all-zero maps and ``status = "no-landmark
 
 from __future__ import annotations
 
+import functools
+
 import json
 import time
 from dataclasses import dataclass, field
@@ -373,14 +375,29 @@ def detect_dataset(root, models, *, subjects: str | None = None, takes: str | No
 
 # ------------------------------------------------------------------------------------ evaluation
 def evaluate_dataset(root, models, *, camera: str = "mono", tol_px: float = 2.0, kinds=("test", "outdoor"),
-                     cross_condition: str | None = "studio", max_frames: int | None = None) -> list[dict]:
+                     cross_condition: str | None = "studio", max_frames: int | None = None,
+                     conditions: list[str] | None = None, executor=None) -> list[dict]:
     """Boundary F-measures on unseen labelled frames, per condition: the condition's own detectors,
     Canny, and (``cross_condition``) the detectors of another condition applied without retraining.
 
     Takes that gave training frames are excluded entirely. When the cross detectors were trained on another image
     size, the frame is resampled to that size and the maps back (the detectors are scale-specific).
     Returns rows dict(condition, detectors, kind_filter, frames, outer_f, inner_f, ...).
+    ``conditions``: only these illumination conditions. ``executor`` (:class:`liplab.parallel.Executor`
+    on a cluster): one task per condition, the same rows in the same order.
     """
+    if executor is not None and executor.distributed:
+        from liplab.parallel import Task
+
+        conds = conditions or _evaluation_conditions(root, camera, kinds)
+        tasks = [Task(functools.partial(evaluate_dataset, camera=camera, tol_px=tol_px, kinds=kinds,
+                                        cross_condition=cross_condition, max_frames=max_frames, conditions=[c]),
+                      (str(root), str(models)), f"contours {c}") for c in conds]
+        with executor:
+            rows = [r for part in executor.run(tasks, desc="contour quality") for r in part]
+        if not rows:
+            raise InputError(f"{root}: no unseen labelled frames of kind {', '.join(kinds)} to evaluate")
+        return rows
     import cv2
 
     from liplab.contours.detector import detect, mouth_roi
@@ -398,7 +415,7 @@ def evaluate_dataset(root, models, *, camera: str = "mono", tol_px: float = 2.0,
             tk = sub.take(t)
             if take_attr(tk, "kind") not in kinds or camera not in tk.cameras():
                 continue
-            if f"{s}/{t}" in used:
+            if f"{s}/{t}" in used or (conditions is not None and take_condition(tk) not in conditions):
                 continue
             frames = labelled_frames(sub, tk, camera)
             pools.setdefault(take_condition(tk), []).extend(frames)
@@ -445,6 +462,21 @@ def evaluate_dataset(root, models, *, camera: str = "mono", tol_px: float = 2.0,
     if not rows:
         raise InputError(f"{root}: no unseen labelled frames of kind {', '.join(kinds)} to evaluate")
     return rows
+
+
+def _evaluation_conditions(root, camera: str, kinds) -> list[str]:
+    """Sorted illumination conditions of the takes :func:`evaluate_dataset` would look at."""
+    from liplab.dataset import Dataset
+
+    ds = Dataset.open(root)
+    out = set()
+    for s in ds.subjects():
+        sub = ds.subject(s)
+        for t in sub.takes():
+            tk = sub.take(t)
+            if take_attr(tk, "kind") in kinds and camera in tk.cameras():
+                out.add(take_condition(tk))
+    return sorted(out)
 
 
 def rows_markdown(rows: list[dict], *, tol_px: float, command: str) -> str:

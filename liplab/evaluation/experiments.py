@@ -212,7 +212,7 @@ def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.
                  surface: bool = False) -> pd.DataFrame:
     """Per-frame lip-region errors (cm) of several methods' world meshes on one take."""
     from liplab.correction import truth_world
-    from liplab.evaluation.metrics import lip_error, surface_error
+    from liplab.evaluation.metrics import lip_error, surface_errors
 
     tk = exp.ds.subject(subject).take(take)
     ctx = exp.contexts.get(subject)
@@ -228,10 +228,13 @@ def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.
     except InputError:
         tracked = np.ones(len(Hh), bool)
     rows = []
-    H = tk.read_mesh("GroundTruth").astype(np.float64) if surface else None
+    if surface:        # every method against the same HQ frames: one BVH per frame for all of them
+        H = tk.read_mesh("GroundTruth").astype(np.float64)
+        surf = dict(zip(meshes, surface_errors(list(meshes.values()), H, ctx.hq_faces, m.mouth_vertices,
+                                               m.lip_vertices)))
     for method, V in meshes.items():
         e = lip_error(V, Hh, m.mouth_vertices, m.lip_vertices)
-        es = surface_error(V, H, ctx.hq_faces, m.mouth_vertices, m.lip_vertices) if surface else np.full(len(V), np.nan)
+        es = surf[method] if surface else np.full(len(V), np.nan)
         for f in range(len(V)):
             rows.append({"subject": subject, "take": take, "frame": f, "category": cats[f], "tracked": bool(tracked[f]),
                          "method": method, "error_cm": float(e[f]), "surface_error_cm": float(es[f])})

@@ -44,19 +44,33 @@ def lip_error(C: np.ndarray, H_hat: np.ndarray, mouth: np.ndarray, lip: np.ndarr
 def surface_error(C: np.ndarray, H: np.ndarray, H_faces: np.ndarray, mouth: np.ndarray, lip: np.ndarray,
                   *, iterations: int = 8) -> np.ndarray:
     """(F,) mean distance (cm) of lip vertices to the HQ surface after rigid ICP on the mouth region."""
+    return surface_errors([C], H, H_faces, mouth, lip, iterations=iterations)[0]
+
+
+def surface_errors(Cs: list[np.ndarray], H: np.ndarray, H_faces: np.ndarray, mouth: np.ndarray, lip: np.ndarray,
+                   *, iterations: int = 8) -> np.ndarray:
+    """(M, F) :func:`surface_error` of M methods' meshes (each (F, V, 3)) against the same HQ frames.
+
+    One ray-casting scene (BVH) per HQ frame serves every method: each ICP iteration queries the
+    mouth vertices of all methods at once, and the rigid fits are solved per method.
+    """
     import open3d as o3d
 
-    out = np.empty(len(C))
-    for f in range(len(C)):      # one ray-casting scene per HQ frame (evaluation only)
+    Cs = np.stack([np.asarray(C, np.float64) for C in Cs])          # (M, F, V, 3)
+    M, F = Cs.shape[:2]
+    out = np.empty((M, F))
+    faces = o3d.core.Tensor(np.asarray(H_faces).astype(np.uint32))
+    for f in range(F):      # one ray-casting scene per HQ frame (evaluation only)
         scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(H[f].astype(np.float32)), o3d.core.Tensor(H_faces.astype(np.uint32)))
-        X = C[f].astype(np.float64)
+        scene.add_triangles(o3d.core.Tensor(H[f].astype(np.float32)), faces)
+        X = Cs[:, f]                                                 # (M, V, 3)
         for _ in range(iterations):
-            q = scene.compute_closest_points(o3d.core.Tensor(X[mouth].astype(np.float32)))["points"].numpy()
-            R, t = kabsch(X[mouth][None], q[None].astype(np.float64))
-            X = X @ R[0].T + t[0]
-        d = scene.compute_distance(o3d.core.Tensor(X[lip].astype(np.float32))).numpy()
-        out[f] = float(d.mean())
+            P = X[:, mouth]
+            q = scene.compute_closest_points(o3d.core.Tensor(P.reshape(-1, 3).astype(np.float32)))["points"]
+            R, t = kabsch(P, q.numpy().reshape(P.shape).astype(np.float64))
+            X = np.einsum("mvj,mij->mvi", X, R) + t[:, None]
+        d = scene.compute_distance(o3d.core.Tensor(X[:, lip].reshape(-1, 3).astype(np.float32))).numpy()
+        out[:, f] = d.reshape(M, -1).mean(axis=1)
     return out
 
 

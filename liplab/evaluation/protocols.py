@@ -433,12 +433,13 @@ def run_front_end(proto, ds, exp):
 
     models = ds.root / proto.get("detectors", "detectors")
     parts, tables = [], []
-    md_i, df_i = inpaint_report(ds.root, step=int(proto.get("inpaint_step", 1)))
+    ex = getattr(exp, "executor", None)      # on a cluster: one task per take / per condition
+    md_i, df_i = inpaint_report(ds.root, step=int(proto.get("inpaint_step", 1)), executor=ex)
     parts += ["## Tattoo inpainting (§3.2.1)", "", md_i]
     tables.append(df_i.assign(section="inpainting"))
     tol = float(proto.get("tolerance_px", 2.0))
     if (models / "detectors.json").exists():
-        rows = contours_eval(ds.root, models, tol_px=tol, max_frames=proto.get("contour_frames"))
+        rows = contours_eval(ds.root, models, tol_px=tol, max_frames=proto.get("contour_frames"), executor=ex)
         parts += ["## Lip contours (§3.2.2)", "",
                   rows_markdown(rows, tol_px=tol, command=f"liplab contours evaluate {ds.root} --models {models}")]
         tables.append(pd.DataFrame(rows).assign(section="contours"))

@@ -19,11 +19,11 @@ from liplab.inpaint.run import Summary, inpaint_dataset, inpaint_take, load_refe
 from liplab.inpaint.texture import LipTexture, UVAtlas, push_pull, splat
 
 
-def report(dataset_root, *, step: int = 1, camera: str = "mono"):
+def report(dataset_root, *, step: int = 1, camera: str = "mono", executor=None):
     """Markdown section for reports/front_end.md and its table; see :func:`liplab.inpaint.evaluate.report`."""
     from liplab.inpaint.evaluate import report as _report
 
-    return _report(dataset_root, step=step, camera=camera)
+    return _report(dataset_root, step=step, camera=camera, executor=executor)
 
 
 __all__ = ["FrameData", "FrameResult", "InkMap", "InpaintParams", "LipMesh", "LipTexture", "Summary", "UVAtlas",

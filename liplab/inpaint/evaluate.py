@@ -118,8 +118,10 @@ def evaluate_take(take, lip_vertices: np.ndarray, *, camera: str = "mono", step:
 
 
 def evaluate(dataset_root: str | os.PathLike, *, subjects: list[str] | None = None, camera: str = "mono",
-             step: int = 1, baseline: dict | None = None):
-    """Per-frame table (pandas.DataFrame) of PSNR/SSIM for every inpainted tattooed take."""
+             step: int = 1, baseline: dict | None = None, executor=None):
+    """Per-frame table (pandas.DataFrame) of PSNR/SSIM for every inpainted tattooed take.
+
+    ``executor`` (:class:`liplab.parallel.Executor` on a cluster): one task per take, the same table."""
     import pandas as pd
 
     from liplab.dataset import Dataset
@@ -139,16 +141,38 @@ def evaluate(dataset_root: str | os.PathLike, *, subjects: list[str] | None = No
     if not todo:
         raise InputError(f"dataset {ds.root} has no inpainted tattooed takes: run `liplab inpaint {dataset_root}` "
                          f"first")
+    if executor is not None and executor.distributed:
+        from liplab.parallel import Task
+
+        tasks = [Task(evaluate_take_task, (str(ds.root), subj.name, t.name, camera, step, baseline),
+                      f"{subj.name}/{t.name} frames 0-{t.num_frames - 1}") for subj, t in todo]
+        with executor:
+            for r in executor.run(tasks, desc="inpaint quality"):
+                rows.extend(r)
+        return pd.DataFrame(rows)
     refs = {}
     for subj, t in progress(todo, desc="inpaint quality", total=len(todo), unit="take"):
         if subj.name not in refs:
-            r = subj.read_reference()
-            if r.get("lip_vertices") is None:
-                raise InputError(f"subject {subj.name}: the reference mesh has no lip_vertices mask")
-            refs[subj.name] = (np.asarray(r["lip_vertices"], bool), r.get("uv"))
+            refs[subj.name] = _reference_lip(subj)
         lip, uv = refs[subj.name]
         rows.extend(evaluate_take(t, lip, camera=camera, step=step, baseline=baseline, uv=uv))
     return pd.DataFrame(rows)
+
+
+def _reference_lip(subj) -> tuple[np.ndarray, np.ndarray | None]:
+    r = subj.read_reference()
+    if r.get("lip_vertices") is None:
+        raise InputError(f"subject {subj.name}: the reference mesh has no lip_vertices mask")
+    return np.asarray(r["lip_vertices"], bool), r.get("uv")
+
+
+def evaluate_take_task(root: str, subject: str, take: str, camera: str, step: int, baseline) -> list[dict]:
+    """Worker task of :func:`evaluate`: the rows of one take."""
+    from liplab.dataset import Dataset
+
+    subj = Dataset.open(root).subject(subject)
+    lip, uv = _reference_lip(subj)
+    return evaluate_take(subj.take(take), lip, camera=camera, step=step, baseline=baseline, uv=uv)
 
 
 def summarize(df):
@@ -161,12 +185,13 @@ def summarize(df):
     return table.reindex([m for m in METHODS if m in table.index])
 
 
-def report(dataset_root: str | os.PathLike, *, step: int = 1, camera: str = "mono") -> tuple[str, "object"]:
+def report(dataset_root: str | os.PathLike, *, step: int = 1, camera: str = "mono",
+           executor=None) -> tuple[str, "object"]:
     """Markdown section for reports/front_end.md and its table (pandas.DataFrame, one row per method).
 
     Reads the ``frameInpainted`` assets written by ``liplab inpaint`` and the hidden truth.
     """
-    df = evaluate(dataset_root, camera=camera, step=step)
+    df = evaluate(dataset_root, camera=camera, step=step, executor=executor)
     table = summarize(df)
     p = InpaintParams()
     names = {"raw": "tattooed frame (no inpainting)",
