@@ -151,8 +151,16 @@ def ordering_checks(err: pd.DataFrame, claims: list[tuple[str, str, str]]) -> pd
 
 
 # ------------------------------------------------------------------------------ protocols
+def _shown(path) -> str:
+    """``path`` relative to the working directory when it lies inside it (reports stay valid in a clone)."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def _header(proto, ds, seconds=None):
-    cmd = f"liplab evaluate {proto['protocol']} --dataset {ds.root}"
+    cmd = f"liplab evaluate {proto['protocol']} --dataset {_shown(ds.root)}"
     lines = [f"# {proto['title']}", "", proto.get("description", "").strip(), "",
              f"Regenerate: `{cmd}` (or `make reproduce`). Dataset: `{ds.root.name}` "
              f"(profile {ds.provenance.get('profile', '?')}, seed {ds.provenance.get('seed', '?')}). "
@@ -435,18 +443,19 @@ def run_front_end(proto, ds, exp):
     parts, tables = [], []
     ex = getattr(exp, "executor", None)      # on a cluster: one task per take / per condition
     md_i, df_i = inpaint_report(ds.root, step=int(proto.get("inpaint_step", 1)), executor=ex)
-    parts += ["## Tattoo inpainting (§3.2.1)", "", md_i]
+    parts += [md_i]                        # (the section brings its own heading)
     tables.append(df_i.assign(section="inpainting"))
     tol = float(proto.get("tolerance_px", 2.0))
     if (models / "detectors.json").exists():
         rows = contours_eval(ds.root, models, tol_px=tol, max_frames=proto.get("contour_frames"), executor=ex)
         parts += ["## Lip contours (§3.2.2)", "",
-                  rows_markdown(rows, tol_px=tol, command=f"liplab contours evaluate {ds.root} --models {models}")]
+                  rows_markdown(rows, tol_px=tol, command=f"liplab contours evaluate {_shown(ds.root)} --models {_shown(models)}")]
         tables.append(pd.DataFrame(rows).assign(section="contours"))
     else:
         parts += ["## Lip contours (§3.2.2)", "", f"No trained detectors at {models}: run `liplab contours train`."]
     md_t, df_t = tracking_report(ds.root)
-    parts += ["## Coarse monocular tracker (§3.2)", "", md_t]
+    parts += [md_t.replace("## Coarse monocular tracker", "## Coarse monocular tracker (§3.2)", 1)
+              .replace(f"`{ds.root}`", f"`{_shown(ds.root)}`")]
     tables.append(df_t.assign(section="tracking"))
     return "\n".join(parts), pd.concat(tables, ignore_index=True), None
 

@@ -141,6 +141,10 @@ def report(dataset_root: str | os.PathLike, *, model=None, settings=None) -> tup
         verdict = "within" if 0.2 <= test_all.mean_cm <= 0.6 else "**outside**"
         lines.append(f"- Test takes: **{test_all.mean_cm:.3f} ± {test_all.std_cm:.3f} cm** over "
                      f"{int(test_all.frames)} frames ({verdict} the 0.2–0.6 cm target).")
+        per = frames[frames.tracked & (frames.kind == "test")].groupby("subject")["error_cm"].mean()
+        if len(per) > 1:
+            lines.append("- Test takes per subject (mean cm): " + ", ".join(f"{k} {v:.3f}" for k, v in per.items())
+                         + ".")
     for split in ("test", "train"):
         h, e = cell(split, "hard (" + "/".join(HARD) + ")"), cell(split, "easy (" + "/".join(EASY) + ")")
         if h is not None and e is not None:
