@@ -136,6 +136,13 @@ class Executor:
         self._client = self._cluster = None
 
     @property
+    def n_workers(self) -> int:
+        """Workers that run the tasks: 1 in-process, else the cluster's current worker count."""
+        if self._client is None:
+            return self.workers or 1
+        return len(self._client.scheduler_info().get("workers", {})) or 1
+
+    @property
     def client(self):
         """The ``distributed.Client`` while the executor is open on a cluster, else None."""
         return self._client

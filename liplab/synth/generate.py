@@ -191,10 +191,10 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
     sensor = SENSORS["phone" if spec.condition == "outdoor" else "studio"]
     # A real 68-point detector is off by 3-5% of the inter-ocular distance (~210 px here; normalized
     # mean errors of good detectors on 300-W): ~2.5 px of frame-to-frame jitter and a slowly drifting
-    # per-landmark bias of up to ~8 px (more outdoors, on the smaller phone frames).
+    # per-landmark bias of up to ~10 px (the phone frames outdoors are smaller: the same pixels are
+    # a larger error there), and on expressive mouths a pull toward the mean (neutral) shape.
     detector = LandmarkDetector(_rng(rec, *spec.seed, 4), n, sigma_px=2.5 if spec.condition == "studio" else 3.0,
-                                drift_px=8.0 if spec.condition == "studio" else 8.0,
-                                dropout=0.0 if spec.condition == "studio" else 0.02, mean_bias=0.2)
+                                drift_px=10.0, dropout=0.0 if spec.condition == "studio" else 0.02, mean_bias=0.3)
     L3_neutral = fm.evaluate_points(ident, np.zeros((1, fm.N_CONTROLS)), world.landmark_params)[0]
     render_rng = _rng(rec, *spec.seed, 5)
     render_cams = list(cams) if (spec.kind == "reference" and rec.sizes["rig_images"]) else [MONO]
@@ -415,6 +415,7 @@ def generate(recipe_path: str | os.PathLike, out: str | os.PathLike, *, profile:
         with timer.stage("takes (wall)"):
             with (executor or Executor()) as ex:
                 results = ex.run(tasks, desc="synth")
+                n_workers = ex.n_workers
         for r in results:
             for k, v in r["seconds"].items():
                 timer.seconds[k] = timer.seconds.get(k, 0.0) + v
@@ -428,7 +429,7 @@ def generate(recipe_path: str | os.PathLike, out: str | os.PathLike, *, profile:
         ds.set_provenance(prov)
         # wall times vary from run to run: kept out of dataset.usda so that the dataset is bitwise reproducible
         timing = {"seconds": {k: round(v, 2) for k, v in timer.seconds.items()}, "seconds_total": round(total, 2),
-                  "workers": getattr(executor, "workers", None)}
+                  "workers": n_workers}
         atomic_write_text(tmp / "generation_log.json", json.dumps({**prov, **timing}, indent=2))
         prov = {**prov, **timing}
         # swap the finished dataset into place
