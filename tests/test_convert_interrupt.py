@@ -20,10 +20,17 @@ from liplab.dataset import Dataset
 from liplab.dataset.meshio import write_obj
 
 
+def _default_signals():
+    # a user's Ctrl-C: when the test itself runs as a background job, SIGINT arrives ignored (SIG_IGN)
+    # and Python would not install its KeyboardInterrupt handler in the child
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _start(args, tmp_path):
     env = dict(os.environ, LIPLAB_PROGRESS="1", PYTHONUNBUFFERED="1")
     return subprocess.Popen([sys.executable, "-m", "liplab", *map(str, args)], cwd=tmp_path, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_default_signals)
 
 
 def _old_take(tmp_path):
