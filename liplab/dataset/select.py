@@ -9,6 +9,19 @@ from pathlib import Path
 from liplab.errors import InputError
 
 
+def select_names(names: list[str], wanted: list[str] | None, what: str, owner: str) -> list[str]:
+    """``names`` narrowed to ``wanted`` (exact names, in the order of ``names``; all when empty).
+
+    InputError naming the unknown ones, e.g. "dataset X has no subject(s) S9 (has: S1, S2)".
+    """
+    if not wanted:
+        return names
+    unknown = [w for w in wanted if w not in names]
+    if unknown:
+        raise InputError(f"{owner} has no {what} {', '.join(unknown)} (has: {', '.join(names) or 'none'})")
+    return [n for n in names if n in wanted]
+
+
 def split_target(target: str | Path) -> tuple[Path, str | None, str | None]:
     """Split ``DATASET[/SUBJECT[/TAKE]]`` (or a path to a take's .usdc) into its parts."""
     p = Path(target)

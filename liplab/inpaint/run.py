@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from liplab.dataset.select import select_names
 from liplab.errors import InputError
 from liplab.inpaint.frame import (InkMap, InpaintParams, LipMesh, build_reference_texture, detect_ink, fill_frame,
                                   prepare_frame)
@@ -116,14 +117,6 @@ def load_reference(subject, camera: str = "mono", params: InpaintParams | None =
                      take=take.name)
 
 
-def _select(names: list[str], wanted: list[str] | None, what: str, owner: str) -> list[str]:
-    if not wanted:
-        return names
-    unknown = [w for w in wanted if w not in names]
-    if unknown:
-        raise InputError(f"{owner} has no {what} {', '.join(unknown)} (has: {', '.join(names) or 'none'})")
-    return [n for n in names if n in wanted]
-
 
 def plan(ds, subjects: list[str] | None = None, takes: list[str] | None = None):
     """([(subject name, [take names])] to inpaint, [(subject, take)] skipped): the tattooed takes.
@@ -131,7 +124,7 @@ def plan(ds, subjects: list[str] | None = None, takes: list[str] | None = None):
     Explicitly requested takes that are not tattooed are an InputError; others are skipped.
     """
     out, skipped = [], []
-    for sname in _select(ds.subjects(), subjects, "subject(s)", f"dataset {ds.root}"):
+    for sname in select_names(ds.subjects(), subjects, "subject(s)", f"dataset {ds.root}"):
         subj = ds.subject(sname)
         names = subj.takes()
         chosen = []

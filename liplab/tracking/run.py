@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from liplab.dataset.select import select_names
 from liplab.errors import InputError
 from liplab.tracking.fit import Identity, Track, TrackerSettings, fit_identity, track
 from liplab.tracking.landmarks import LandmarkSource, get_source
@@ -160,14 +161,6 @@ def write_track(take, model: FaceModel, identity: Identity, tr: Track, landmarks
     return take.save()
 
 
-def _select(names: list[str], wanted: list[str] | None, what: str, where: str) -> list[str]:
-    if not wanted:
-        return names
-    missing = [w for w in wanted if w not in names]
-    if missing:
-        raise InputError(f"{where} has no {what} {', '.join(missing)} (has: {', '.join(names) or 'none'})")
-    return [n for n in names if n in wanted]
-
 
 def track_dataset(root, *, subjects: list[str] | None = None, takes: list[str] | None = None,
                   overwrite: bool = False, landmarks: str | LandmarkSource = "synthetic", camera: str = "mono",
@@ -197,7 +190,7 @@ def track_dataset(root, *, subjects: list[str] | None = None, takes: list[str] |
     elif not isinstance(model, FaceModel):
         model = FaceModel.load(model)
     source = get_source(landmarks)
-    subj_names = _select(ds.subjects(), subjects, "subject(s)", f"dataset {ds.root}")
+    subj_names = select_names(ds.subjects(), subjects, "subject(s)", f"dataset {ds.root}")
     plan = []
     for sname in subj_names:
         subj = ds.subject(sname)
