@@ -6,3 +6,8 @@ README for the pipeline; modules map to paper sections.
 """
 
 __version__ = "0.1.0"
+
+# one BLAS thread per process: bitwise-identical results under any load (see liplab.numerics)
+from liplab.numerics import pin_blas_threads as _pin_blas_threads  # noqa: E402
+
+_pin_blas_threads()

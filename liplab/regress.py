@@ -671,36 +671,13 @@ def cross_validate_groups(X, Y, groups, sigmas=DEFAULT_SIGMAS, lambdas=DEFAULT_L
 
 
 def cv_fold_task(K: np.ndarray, X: np.ndarray, groups: np.ndarray, tr: np.ndarray, va: np.ndarray, sigma,
-                 lambdas: np.ndarray, prototype_stride: int, standardize: bool,
-                 blas_threads: int | None = None) -> np.ndarray:
+                 lambdas: np.ndarray, prototype_stride: int, standardize: bool) -> np.ndarray:
     """Worker task of :func:`cross_validate_groups`: validation SSE (L,) of one fold and one σ
-    (``None``: affine) for every λ — the same computation as the in-process loop.
-
-    ``blas_threads``: run the BLAS calls with this many threads. OpenBLAS splits some products
-    differently with another thread count (a last-bit difference), so the coordinator passes its
-    own count and the table equals the in-process one exactly.
-    """
-    from contextlib import nullcontext
-
-    limit = nullcontext()
-    if blas_threads:
-        from threadpoolctl import threadpool_limits
-
-        limit = threadpool_limits(limits=int(blas_threads), user_api="blas")
-    with limit:
-        Ktt, Ktv, tvv = _centred_gram_blocks(K, tr, va)
-        Ptr, Pva = _sweep_designs(X[tr], X[va], sigma, prototype_stride, groups[tr], standardize)
-        return _closed_form_errors(Ptr, Pva, Ktt, Ktv, tvv, lambdas)
-
-
-def _blas_threads() -> int | None:
-    """Threads of this process's BLAS (None when unknown)."""
-    try:
-        from threadpoolctl import threadpool_info
-    except ImportError:  # pragma: no cover
-        return None
-    n = [i["num_threads"] for i in threadpool_info() if i.get("user_api") == "blas"]
-    return max(n) if n else None
+    (``None``: affine) for every λ — the same computation as the in-process loop (both run BLAS
+    on one thread, :mod:`liplab.numerics`, so the table is exactly the in-process one)."""
+    Ktt, Ktv, tvv = _centred_gram_blocks(K, tr, va)
+    Ptr, Pva = _sweep_designs(X[tr], X[va], sigma, prototype_stride, groups[tr], standardize)
+    return _closed_form_errors(Ptr, Pva, Ktt, Ktv, tvv, lambdas)
 
 
 def _cv_on_executor(executor, K, X, groups, folds, sig, lambdas, prototype_stride, standardize) -> list:
@@ -708,8 +685,7 @@ def _cv_on_executor(executor, K, X, groups, folds, sig, lambdas, prototype_strid
 
     with executor:
         Kf, Xf, gf = executor.scatter(K), executor.scatter(X), executor.scatter(groups)
-        blas = _blas_threads()
-        tasks = [Task(cv_fold_task, (Kf, Xf, gf, tr, va, sigma, lambdas, prototype_stride, standardize, blas),
+        tasks = [Task(cv_fold_task, (Kf, Xf, gf, tr, va, sigma, lambdas, prototype_stride, standardize),
                       f"cv fold {f + 1}/{len(folds)} ({va.size} held-out frames) "
                       + ("affine" if sigma is None else f"sigma {sigma:g}"))
                  for f, (tr, va) in enumerate(folds) for sigma in sig]

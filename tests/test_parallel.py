@@ -137,10 +137,9 @@ def test_stages_bitwise_identical_with_1_and_2_workers(reference, base, cluster1
         got[n] = snapshot(root)
         assert not list(root.rglob(".*.tmp*")), "temporary files left behind"
     assert_bitwise(got[1], got[2], "1 worker vs 2 workers")
-    # tracking and contour detection are single-threaded in-process too: identical to the in-process run
-    for k in ref:
-        if not k.endswith(("corrected", "ood")):
-            assert ref[k].tobytes() == got[2][k].tobytes(), f"in-process vs 2 workers: {k}"
+    # every process runs BLAS on one thread (liplab.numerics): the in-process run is identical too,
+    # corrected meshes and OOD scores included
+    assert_bitwise(ref, got[2], "in-process vs 2 workers")
     tests = {k.rsplit("/", 1)[0] for k in got[2] if "/test_" in k}
     assert len(tests) >= 2 and all(f"{t}/corrected" in got[2] for t in tests)   # S1 and S5 test takes
 

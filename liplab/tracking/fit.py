@@ -386,8 +386,7 @@ def fit_identity(model: FaceModel, frames: list[tuple[np.ndarray, object]], sett
     Returns:
         :class:`Identity` (scale = model→world cm per model unit).
     """
-    with _single_thread_blas():
-        return _fit_identity(model, frames, settings or TrackerSettings(), what)
+    return _fit_identity(model, frames, settings or TrackerSettings(), what)
 
 
 def _fit_identity(model: FaceModel, frames, st: TrackerSettings, what: str) -> Identity:
@@ -557,8 +556,8 @@ def track(model: FaceModel, identity: Identity, landmarks: np.ndarray, camera,
     residual = np.full(F, np.nan)
     reasons: dict[int, str] = {}
     t0 = time.perf_counter()
-    with _single_thread_blas():
-        _track_loop(fs, prep, st, base3, camera, identity, pose, weights, tracked, residual, reasons)
+    # (BLAS runs on one thread in every liplab process: threads only spin on these ~100x80 problems)
+    _track_loop(fs, prep, st, base3, camera, identity, pose, weights, tracked, residual, reasons)
     seconds = time.perf_counter() - t0
     if not tracked.any():
         why = sorted(set(reasons.values()))
@@ -569,17 +568,6 @@ def track(model: FaceModel, identity: Identity, landmarks: np.ndarray, camera,
     idx[idx < 0] = np.flatnonzero(tracked)[0]
     pose, weights = pose[idx], weights[idx]
     return Track(pose=pose, weights=weights, tracked=tracked, residual=residual, reasons=reasons, seconds=seconds)
-
-
-def _single_thread_blas():
-    """BLAS on one thread: the tracker's matrices are ~100x80, where OpenBLAS threads only spin (20x slower)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
-        import contextlib
-
-        return contextlib.nullcontext()
-    return threadpool_limits(1, "blas")
 
 
 def _track_loop(fs, prep, st, base3, camera, identity, pose, weights, tracked, residual, reasons) -> None:
