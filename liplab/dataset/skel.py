@@ -501,12 +501,13 @@ def solve_rig(N, B, P, a_neg, a_pos, X, x0, bounds, *, ridge: float = RIDGE):
     frames solved by the scipy fallback, lo, hi).
     """
     E, K = len(B), len(P)
-    A = np.concatenate([B.reshape(E, -1), P.reshape(K, -1)]).T  # (3V, n)
+    A = np.concatenate([B.reshape(E, N.size), P.reshape(K, N.size)]).T  # (3V, n)
     G = A.T @ A
     dg = np.diag(G).copy()
     lo = np.r_[np.full(E, bounds[0]), a_neg]
     hi = np.r_[np.full(E, bounds[1]), a_pos]
-    Gr = G + ridge * np.diag(dg)
+    lam = ridge * dg * (np.arange(E + K) < E)  # on the expression weights only
+    Gr = G + np.diag(lam)
     F = len(X)
     Hm = np.empty((F, E + K))
     flatN = N.reshape(-1)
@@ -514,7 +515,7 @@ def solve_rig(N, B, P, a_neg, a_pos, X, x0, bounds, *, ridge: float = RIDGE):
         b = X[a:a + CHUNK].reshape(len(X[a:a + CHUNK]), -1) - flatN
         Hm[a:a + CHUNK] = b @ A
     x0 = np.clip(x0, lo, hi)
-    Hm += ridge * dg * x0
+    Hm += lam * x0
     # start: the tracker's weights and the correctives' projection of what they leave
     start = x0.copy()
     if K:
