@@ -76,8 +76,8 @@ bone, the rig mesh with an Armature modifier and one shape key per blend shape, 
 keeps its rate) but imports a mesh's custom ``liplab:`` attributes as custom properties of the mesh
 data, so the rate is in ``liplab:framesPerSecond``; ``liplab/dataset/blender_import.py`` (runs in
 Blender, needs only bpy) imports a file and sets the scene's fps from it, and widens the shape keys'
-slider ranges to ``liplab:expressionWeightBounds`` when those exceed [0, 1]. :data:`BLENDER_IMPORT` is
-its two-line core.
+slider ranges to ``liplab:expressionWeightBounds`` when those exceed [0, 1] (its docstring has the
+two-line core for scripts of your own).
 """
 
 from __future__ import annotations
@@ -106,12 +106,6 @@ COARSE = "Tracker/Coarse"
 RESIDUAL_COLOR = (0.1, 0.35, 0.8)
 RIG_COLOR = (0.75, 0.45, 0.35)
 CHUNK = 256            # frames per block (bounded memory)
-
-BLENDER_IMPORT = (
-    "bpy.ops.wm.usd_import(filepath=PATH)\n"
-    "f = next(m['liplab:framesPerSecond'] for m in bpy.data.meshes if 'liplab:framesPerSecond' in m); "
-    "bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = round(f), round(f) / f\n")
-
 
 @dataclass
 class RigResult:
@@ -188,7 +182,7 @@ def invert_similarity(M: np.ndarray) -> np.ndarray:
 
 def apply_transform(M: np.ndarray, X: np.ndarray) -> np.ndarray:
     """(F, 4, 4) transforms applied to (F, V, 3) points (column vectors)."""
-    return np.einsum("fij,fvj->fvi", M[:, :3, :3], X) + M[:, None, :3, 3]
+    return np.matmul(X, np.swapaxes(M[:, :3, :3], 1, 2)) + M[:, None, :3, 3]  # batched GEMM, not einsum
 
 
 def quat_matrix(q: np.ndarray) -> np.ndarray:
@@ -488,9 +482,6 @@ class _Rig:
     world: np.ndarray       # (F, V, 3) float32 rig evaluation (world cm)
     residual: np.ndarray    # (F, V) float32 cm
     s0: float
-    x: np.ndarray           # (F, n) solution (expression weights, corrective coefficients)
-    lo: np.ndarray
-    hi: np.ndarray
 
 
 def solve_rig(N, B, P, a_neg, a_pos, X, x0, bounds, *, ridge: float = RIDGE):
@@ -609,7 +600,7 @@ def export_blendshapes(take, out, *, model: str | None = None, correctives: int 
     X = apply_transform(invert_similarity(J), R_world.astype(np.float64))  # targets in rig space
     E = fm.n_blendshapes
     x0 = np.concatenate([w_track, np.zeros((F, K))], axis=1)
-    x, iters, fallback, lo, hi = solve_rig(rest.astype(np.float64), Bexp, P, a_neg, a_pos, X, x0, bounds)
+    x, iters, fallback, _, _ = solve_rig(rest.astype(np.float64), Bexp, P, a_neg, a_pos, X, x0, bounds)
     # authored shapes: expressions, then per component a positive and/or a negative corrective
     names = valid_shape_names(fm.blendshape_names)
     source_names = list(fm.blendshape_names)
@@ -641,7 +632,7 @@ def export_blendshapes(take, out, *, model: str | None = None, correctives: int 
         residual[a:b] = np.linalg.norm(Wd - R_world[a:b], axis=-1)
     solve_seconds = time.perf_counter() - t_solve
     rig = _Rig(names=names, source_names=source_names, kinds=kinds, offsets=offsets, rest=rest, weights=weights,
-               t=t_j, q=q_j, sc=sc_j, J=J, world=world, residual=residual, s0=s0, x=x, lo=lo, hi=hi)
+               t=t_j, q=q_j, sc=sc_j, J=J, world=world, residual=residual, s0=s0)
     result = RigResult(path=out, label=label, which=which, frames=F, fps=take.fps, start=take.start,
                        expression_shapes=E, correctives=K, corrective_source=src,
                        corrective_takes=[ex._take_label(t) for t in sources], shape_names=names, bounds=bounds,
