@@ -115,3 +115,43 @@ class PinholeCamera:
                       [0.0, fx if fy is None else fy, height / 2 if cy is None else cy],
                       [0.0, 0.0, 1.0]])
         return PinholeCamera(K=K, R=R, t=t, width=width, height=height, name=name)
+
+
+def triangulate(cameras: list[PinholeCamera], pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points seen by several calibrated cameras, by linear (DLT) triangulation in least squares.
+
+    Args:
+        cameras: C cameras (distortion ignored: liplab's own cameras have none).
+        pixels: (C, N, 2) pixel positions of N points in each camera; NaN where a camera did not
+            see (or did not detect) a point.
+    Returns:
+        points (N, 3) in world cm (NaN where fewer than two cameras saw the point) and the RMS
+        reprojection error (N,) in pixels.
+
+    Each view adds the two rows ``x P_3 - P_1`` and ``y P_3 - P_2`` of the homogeneous system
+    ``A X = 0`` (Hartley & Zisserman §12.2), scaled by the camera's focal length so that every view
+    weighs by its pixel error; the solution is the last right singular vector, batched over points.
+    """
+    pixels = np.asarray(pixels, dtype=np.float64)
+    if pixels.ndim != 3 or pixels.shape[0] != len(cameras) or pixels.shape[2] != 2:
+        raise InputError(f"triangulate: pixels must be (cameras, points, 2) with {len(cameras)} cameras, "
+                         f"got {pixels.shape}")
+    P = np.stack([cam.K @ np.hstack([cam.R, cam.t[:, None]]) for cam in cameras])        # (C, 3, 4)
+    seen = np.isfinite(pixels).all(axis=2)                                                  # (C, N)
+    x = np.where(seen[..., None], pixels, 0.0)
+    w = seen / np.array([cam.K[0, 0] for cam in cameras])[:, None]                         # (C, N)
+    rows = np.concatenate([x[..., :1, None] * P[:, None, 2:3] - P[:, None, 0:1],
+                           x[..., 1:2, None] * P[:, None, 2:3] - P[:, None, 1:2]], axis=2)  # (C, N, 2, 4)
+    A = (rows * w[..., None, None]).transpose(1, 0, 2, 3).reshape(pixels.shape[1], -1, 4)  # (N, 2C, 4)
+    _, _, Vt = np.linalg.svd(A)
+    Xh = Vt[:, -1]
+    enough = seen.sum(axis=0) >= 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        X = Xh[:, :3] / Xh[:, 3:4]
+    X[~enough] = np.nan
+    proj = np.stack([cam.project(X) for cam in cameras])                                  # (C, N, 2)
+    sq = np.where(seen, ((proj - pixels) ** 2).sum(axis=2), 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.sqrt(sq.sum(axis=0) / seen.sum(axis=0))
+    rms[~enough] = np.nan
+    return X, rms

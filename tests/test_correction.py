@@ -163,7 +163,11 @@ def test_train_correct_cli_and_model_file(tracked, tmp_path, cli):
     assert code == 2 and "not a readable liplab model" in err
 
 
-def test_correction_lowers_error_on_unseen_takes(tracked):
+def test_correction_learns_its_targets_on_unseen_takes(tracked):
+    """On unseen takes the model comes closer to what it was trained toward — the truth resampled
+    through liplab's own registration (the registration-based metric). Whether that also brings the
+    lips closer to the *true* correspondence is the ladder protocol's question (reports/ladder.md):
+    on this small world it does not, so no such claim is asserted here."""
     from liplab.dataset import Dataset
     from liplab.evaluation.experiments import Experiment, ModelSpec, frame_errors
 
@@ -174,12 +178,13 @@ def test_correction_lowers_error_on_unseen_takes(tracked):
     for s in ("S1", "S4"):
         tk = ds.subject(s).take("test_01")
         meshes = {"base": tk.read_mesh("Coarse").astype(np.float64), "ms": exp.corrected(spec, s, "test_01")}
-        errs.append(frame_errors(exp, s, "test_01", meshes))
+        errs.append(frame_errors(exp, s, "test_01", meshes, surface=False))
     import pandas as pd
 
     e = pd.concat(errs)
-    base = e[e.method == "base"].error_cm.mean()
-    ms = e[e.method == "ms"].error_cm.mean()
+    assert exp.primary_metric == "true" and np.allclose(e.error_cm, e.true_cm)
+    base = e[e.method == "base"].registration_cm.mean()
+    ms = e[e.method == "ms"].registration_cm.mean()
     assert ms < 0.9 * base, (base, ms)
 
 

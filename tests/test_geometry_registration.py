@@ -105,8 +105,10 @@ def test_bad_landmarks_are_clear_errors():
     with pytest.raises(InputError, match="source landmark 3"):
         register(Vs, Fs, Vt, Ft, bad_ids, truth[lm])
     nan = truth[lm].copy()
-    nan[0, 0] = np.nan
-    with pytest.raises(InputError, match="NaN"):
+    nan[0, 0] = np.nan                      # a target landmark given as NaN is left out ...
+    assert len(register(Vs, Fs, Vt, Ft, lm, nan).landmark_error) == len(lm) - 1
+    nan[2:] = np.nan                        # ... but at least 3 must remain
+    with pytest.raises(InputError, match="at least 3 landmarks"):
         register(Vs, Fs, Vt, Ft, lm, nan)
     line = lm[:5]
     with pytest.raises(InputError):

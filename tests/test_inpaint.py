@@ -207,11 +207,12 @@ def test_cli_inpaints_tattooed_takes_and_reports_quality(dataset, cli):
 
     code, out, err = cli("inpaint", dataset)
     assert code == 0, err
-    assert "inpainted 60 frames of 5 takes" in out
+    # only the training takes carry the tattoo (a test take is filmed as a real test video would be)
+    assert "inpainted 48 frames of 4 takes" in out and "skipped 2 takes that are not tattooed" in out
     subj = Dataset.open(dataset).subject("S1")
     for name in subj.takes():
         take = subj.take(name)
-        if name == "reference":
+        if name == "reference" or name.startswith("test_"):
             assert "frameInpainted" not in take.asset_kinds("mono")
             continue
         paths = take.assets("mono", "frameInpainted")
@@ -222,16 +223,16 @@ def test_cli_inpaints_tattooed_takes_and_reports_quality(dataset, cli):
     text, table = report(dataset)
     assert "| geometry-guided (ours" in text and "PSNR" in text
     assert set(table.index) == {"raw", "telea", "ours"}
-    assert (table["frames"] == 60).all()
+    assert (table["frames"] == 48).all()
     assert table.loc["ours", "psnr_db"] >= table.loc["raw", "psnr_db"] + 6
     assert table.loc["ours", "psnr_db"] >= table.loc["telea", "psnr_db"] + 3   # quick (320x240); ≥ 6 on default
     assert table.loc["ours", "ssim"] > table.loc["telea", "ssim"] > table.loc["raw", "ssim"]
 
     # existing results are only replaced with --overwrite
-    code, out, err = cli("inpaint", dataset, "--takes", "test_01")
+    code, out, err = cli("inpaint", dataset, "--takes", "train_01_rolling")
     assert code == 2 and "already has frameInpainted assets" in err and "--overwrite" in err
     assert err.count("\n") == 1
-    code, out, err = cli("inpaint", dataset, "--takes", "test_01", "--overwrite")
+    code, out, err = cli("inpaint", dataset, "--takes", "train_01_rolling", "--overwrite")
     assert code == 0 and "inpainted 12 frames of 1 takes" in out
 
 

@@ -317,7 +317,8 @@ def test_inpaint_on_two_workers_writes_identical_frames(quick_dataset, cluster2,
         shutil.copytree(quick_dataset, root)
         summary = inpaint_dataset(root, subjects=list(SUBJECTS), overwrite=True, executor=ex)
         quality[key] = evaluate(root, step=2, executor=ex)          # the front-end report's table, per take
-        assert {s for s, *_ in summary.takes} == set(SUBJECTS) and summary.frames > 0
+        # S5 never trains: none of its takes is tattooed
+        assert {s for s, *_ in summary.takes} == {"S1"} and summary.frames > 0
         ds = Dataset.open(root)
         takes = [(s, ds.subject(s).take(t)) for s in SUBJECTS for t in ds.subject(s).takes()]
         out[key] = {f"{s}/{tk.name}/{p.name}": p.read_bytes() for s, tk in takes

@@ -49,9 +49,10 @@ def test_tracker_topology_differs_and_has_75_blendshapes():
     assert np.median(np.linalg.norm(lm - ref, axis=1)) < 2.0     # mm
 
 
-def test_rolling_is_a_rotation_of_the_cross_section():
-    """Rolling the upper lip in rotates its profile: the inner edge moves into the mouth (-z) and up,
-    and the vermilion's visible height shrinks; a linear offset would move all lip points alike."""
+def test_rolling_in_turns_and_reshapes_the_lip():
+    """Rolling the upper lip in turns its profile into the mouth (the inner edge goes -z) *and* changes
+    its shape: the red lip disappears inward (the border comes down toward the lip line) and the lip
+    gets shorter along its profile — a rotation of an unchanged profile would keep that length."""
     topo = fm.hq_topology("quick")
     P0 = fm.evaluate(fm.GENERIC, np.zeros((1, fm.N_CONTROLS)), topo)[0]
     P1 = fm.evaluate(fm.GENERIC, fm.controls(roll_in_upper=1.0)[None], topo)[0]
@@ -59,10 +60,15 @@ def test_rolling_is_a_rotation_of_the_cross_section():
     s = topo.s
     edge = centre & np.isclose(s, fm.S_INNER, atol=0.02)
     border = centre & np.isclose(s, fm.S_BORDER, atol=0.02)
-    d_edge = (P1 - P0)[edge].mean(0)
-    d_border = (P1 - P0)[border].mean(0)
-    assert d_edge[2] < -0.2                         # the lip edge goes into the mouth
-    assert np.linalg.norm(d_edge) > 4 * np.linalg.norm(d_border)
+    assert (P1 - P0)[edge].mean(0)[2] < -0.2                 # the lip edge goes into the mouth
+    assert (P1 - P0)[border].mean(0)[1] < -0.1               # the vermilion border comes down
+
+    def profile_length(P):
+        idx = np.flatnonzero(centre & (s >= fm.S_INNER) & (s <= fm.S_BORDER))
+        idx = idx[np.argsort(s[idx])]
+        return np.linalg.norm(np.diff(P[idx], axis=0), axis=1).sum()
+
+    assert profile_length(P1) < 0.9 * profile_length(P0)
 
 
 def test_sticky_lips_join_in_the_middle_while_open():

@@ -56,8 +56,8 @@ def source_dataset() -> Path:
 
 def copy_subjects(src: Path, dst: Path, subjects) -> Path:
     """A new dataset at ``dst`` with ``subjects`` of ``src``: dataset layer (subject list narrowed),
-    tracker model, and per subject its layers, labels and monocular frames (raw and inpainted; no
-    truth, no rig frames, no contour maps)."""
+    tracker model, and per subject its layers, labels, monocular frames (raw and inpainted) and the
+    studio views of the reference capture (no truth, no contour maps)."""
     from pxr import Sdf, Vt
 
     from liplab.errors import InputError
@@ -79,10 +79,16 @@ def copy_subjects(src: Path, dst: Path, subjects) -> Path:
             if f.is_file() and f.suffix in (".usda", ".usdc"):
                 shutil.copy2(f, dst / s / f.name)
             elif f.is_dir() and f.name not in ("truth", "contours"):
-                # frames/, frames_inpainted/ (per camera: only the monocular one), labels/
-                sub = f / "mono"
-                if sub.is_dir():
-                    shutil.copytree(sub, dst / s / f.name / "mono")
+                # frames/, frames_inpainted/ (per camera: the monocular one, and the studio views of the
+                # reference capture, which the correspondence stage reads), labels/
+                if (f / "mono").is_dir():
+                    for cam in f.iterdir():
+                        if cam.name == "mono":
+                            shutil.copytree(cam, dst / s / f.name / "mono")
+                        elif cam.is_dir():
+                            (dst / s / f.name / cam.name).mkdir(parents=True)
+                            for img in cam.glob("reference_*"):
+                                shutil.copy2(img, dst / s / f.name / cam.name / img.name)
                 else:
                     shutil.copytree(f, dst / s / f.name)
     return dst

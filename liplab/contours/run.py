@@ -9,9 +9,9 @@ outer detector are trained per condition.
 (``{"camera", "image_size": [W, H], "frames": {"<i>": {"outer": [[[x, y], ...], ...], "inner": [...]}}}``).
 A condition's detectors are trained from ``labels_per_condition`` frames (default 8) spread evenly
 over the labelled frames of its *training takes*: takes with ``liplab:kind = "train"``; for a
-condition without such takes (the outdoor light of the synthetic world), the non-test takes of
-the training subjects (subjects that have a train take); imported takes without a kind count as
-training takes. The chosen frames are recorded in the model index; the evaluation leaves out
+condition without such takes (the outdoor light of the synthetic world), the *calibration* takes
+(``liplab:kind = "calibration"``: labelled, never evaluated) of the training subjects; imported
+takes without a kind count as training takes. Test and outdoor takes never give a training frame. The chosen frames are recorded in the model index; the evaluation leaves out
 every take that gave a training frame. Frames are the inpainted ones (``frameInpainted``) when a take has them, else the raw
 frames; the mouth ROI comes from the frame's 68 landmarks (frames without landmarks are skipped).
 
@@ -61,6 +61,9 @@ def frame_source(take, camera: str) -> str:
     if "frameInpainted" in kinds:
         return "frameInpainted"
     if "frame" in kinds:
+        if bool(take_attr(take, "tattooed", False)):
+            warn(f"take {take.name}: tattooed but not inpainted: the contours are detected on the tattooed "
+                 f"frames (run `liplab inpaint` first)")
         return "frame"
     raise InputError(f"take {take.name}: camera {camera} has no frames")
 
@@ -136,8 +139,10 @@ def _landmarks(take, camera: str, n: int) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------ training
 def _is_fallback_take(kind, subject_trains: bool) -> bool:
-    """A non-test take of a training subject (used for conditions without train takes)."""
-    return kind not in ("test", "reference") and subject_trains
+    """A calibration take of a training subject (labelled, never evaluated: the detectors of a
+    condition without train takes, e.g. outdoor light, learn from it). Test and outdoor takes are
+    never used for training: they are what the detectors are evaluated on."""
+    return kind == "calibration" and subject_trains
 
 
 def plan_training(ds, *, labels_per_condition: int = 8, camera: str = "mono",

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from liplab.errors import InputError
-from liplab.log import log
+from liplab.log import log, warn
 
 
 @dataclass(frozen=True)
@@ -31,6 +31,18 @@ class ModelSpec:
 
     def key(self, ds_key: str, code_key: str) -> str:
         return hashlib.sha256(json.dumps([asdict(self), ds_key, code_key], sort_keys=True).encode()).hexdigest()[:16]
+
+
+def load_true_embedding(ds, n_vertices: int):
+    """The world's true embedding of the tracker vertices on the HQ topology
+    (``truth/correspondence.npz`` of a synthetic dataset), or None. Evaluation only."""
+    from liplab.geometry import Embedding
+    from liplab.tracking.evaluate import load_correspondence
+
+    if not (Path(ds.root) / "truth" / "correspondence.npz").is_file():
+        return None
+    tri, bary = load_correspondence(ds.root, n_vertices)
+    return Embedding(tri, bary)
 
 
 def train_subjects(ds) -> list[str]:
@@ -83,9 +95,11 @@ def dataset_key(ds) -> str:
 class Experiment:
     """Trains (or reuses) models and corrects test takes on one dataset, with cached per-take features."""
 
-    def __init__(self, ds, *, models_dir: Path | None = None, force: bool = False, executor=None):
+    def __init__(self, ds, *, models_dir: Path | None = None, force: bool = False, executor=None,
+                 metric: str = "auto"):
         """``executor``: a :class:`liplab.parallel.Executor`; on a cluster, the protocols evaluate one
-        take per task and the λ/σ cross-validation runs its (fold, σ) pairs as tasks."""
+        take per task and the λ/σ cross-validation runs its (fold, σ) pairs as tasks. ``metric``:
+        the primary metric (``auto``: true correspondence when the dataset knows it, else surface)."""
         from liplab.correction import load_face_model
 
         self.ds = ds
@@ -101,6 +115,14 @@ class Experiment:
         self._recs: dict = {}
         self.ds_key = dataset_key(ds)
         self.code_key = code_key(*MODEL_CODE)
+        self.true_embedding = load_true_embedding(ds, self.model.n_vertices)
+        if metric not in ("auto", "true", "surface"):
+            raise InputError(f"unknown primary metric {metric!r}; use auto, true or surface")
+        if metric == "true" and self.true_embedding is None:
+            warn(f"{ds.root} has no known correspondence (truth/correspondence.npz): "
+                 "the true-correspondence metric falls back to the surface distance")
+        #: "true" on data with a known correspondence (synthetic), else "surface"
+        self.primary_metric = "surface" if metric == "surface" or self.true_embedding is None else "true"
 
     # ------------------------------------------------------------------ data
     def _extractor(self, feature_set: str, rotation_compensation: bool):
@@ -165,22 +187,28 @@ class Experiment:
         return pd.read_csv(p) if p.exists() else None
 
     # --------------------------------------------------------------- correct
+    def reconstructor(self, ctx, mask: np.ndarray):
+        """The prefactored reconstruction of a subject's tracker neutral for a layer mask (cached)."""
+        from liplab.correction import make_reconstructor
+
+        key = (ctx.name, hashlib.sha1(np.packbits(mask).tobytes()).hexdigest())
+        if key not in self._recs:
+            self._recs[key] = make_reconstructor(ctx, mask)
+        return self._recs[key]
+
     def corrected(self, spec: ModelSpec, subject: str, take: str, *, write: bool = False) -> np.ndarray:
         """Corrected world meshes (F, V, 3) of a test take (untracked frames keep the tracker's mesh)."""
-        from liplab.correction import _apply, canonical_tracker, make_reconstructor
+        from liplab.correction import _apply, canonical_tracker
 
         cm = self.get_model(spec)
         td = self.test_data(subject, take, spec.feature_set, spec.rotation_compensation)
         tk = self.ds.subject(subject).take(take)
         C, poses, _ = canonical_tracker(tk)
         ctx = self.contexts[subject]
-        rk = (subject, spec.name)
-        if rk not in self._recs:
-            self._recs[rk] = make_reconstructor(ctx, cm.face_mask_)
         out = C.copy()
         idx = np.flatnonzero(td.valid)
         if idx.size:
-            out[idx] = self._recs[rk].reconstruct(C[idx], cm.predict_layer(td.X[idx]))
+            out[idx] = self.reconstructor(ctx, cm.face_mask_).reconstruct(C[idx], cm.predict_layer(td.X[idx]))
         V = _apply(poses, out)
         if write:
             which = f"Corrected/{spec.name}"
@@ -208,34 +236,63 @@ def test_takes(ds, subjects, pattern: str = "test_*") -> list[tuple[str, str]]:
     return out
 
 
+METRIC_LABELS = {
+    "true": "true correspondence",
+    "surface": "surface distance",
+    "registration": "registration-based (paper's protocol)",
+}
+#: per-frame error columns (cm) of each metric
+METRIC_COLUMNS = {"true": "true_cm", "surface": "surface_cm", "registration": "registration_cm"}
+
+
 def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.ndarray], *,
-                 surface: bool = False) -> pd.DataFrame:
-    """Per-frame lip-region errors (cm) of several methods' world meshes on one take."""
-    from liplab.correction import truth_world
+                 surface: bool = True) -> pd.DataFrame:
+    """Per-frame lip-region errors (cm) of several methods' world meshes on one take, in every metric.
+
+    Columns ``true_cm`` (against the truth resampled through the world's known correspondence, when
+    the dataset has one), ``surface_cm`` (distance to the HQ surface, no correspondence; computed
+    when ``surface``), ``registration_cm`` (through liplab's own §4.1 embedding — what the training
+    targets are built through, so only for comparison with the paper) and ``error_cm``: the primary
+    metric of the experiment (:attr:`Experiment.primary_metric`).
+    """
     from liplab.evaluation.metrics import lip_error, surface_errors
+    from liplab.geometry import Embedding, resample
 
     tk = exp.ds.subject(subject).take(take)
     ctx = exp.contexts.get(subject)
     if ctx is None:
         from liplab.correction import load_subject_context
 
-        ctx = exp.contexts[subject] = load_subject_context(exp.ds.subject(subject), exp.model)
-    Hh = truth_world(tk, ctx)
+        ctx = exp.contexts[subject] = load_subject_context(exp.ds.subject(subject), exp.model,
+                                                           need_correspondence=False)
+    H = tk.read_mesh("GroundTruth").astype(np.float64)
+    hq_faces = tk.read_faces("GroundTruth").astype(np.int64)
     m = exp.model
-    cats = tk.categories() or ["?"] * len(Hh)
+    n = len(H)
+    cats = tk.categories() or ["?"] * n
     try:
         tracked = tk.read_frame_data("Tracker/Coarse", "tracked").astype(bool).reshape(-1)
     except InputError:
-        tracked = np.ones(len(Hh), bool)
+        tracked = np.ones(n, bool)
+    nan = np.full(n, np.nan)
+    truth = {}
+    if exp.true_embedding is not None:
+        truth["true"] = resample(H, hq_faces, exp.true_embedding)
+    if ctx.has_correspondence:
+        truth["registration"] = resample(H, hq_faces, Embedding(ctx.tri, ctx.bary))
+    errs = {k: {} for k in METRIC_COLUMNS}
+    for metric, Hh in truth.items():
+        for method, V in meshes.items():
+            errs[metric][method] = lip_error(V, Hh, m.mouth_vertices, m.lip_vertices)
+    need_surface = surface or exp.primary_metric == "surface"
+    if need_surface:        # every method against the same HQ frames: one BVH per frame for all of them
+        errs["surface"] = dict(zip(meshes, surface_errors(list(meshes.values()), H, hq_faces, m.mouth_vertices,
+                                                          m.lip_vertices)))
     rows = []
-    if surface:        # every method against the same HQ frames: one BVH per frame for all of them
-        H = tk.read_mesh("GroundTruth").astype(np.float64)
-        surf = dict(zip(meshes, surface_errors(list(meshes.values()), H, ctx.hq_faces, m.mouth_vertices,
-                                               m.lip_vertices)))
     for method, V in meshes.items():
-        e = lip_error(V, Hh, m.mouth_vertices, m.lip_vertices)
-        es = surf[method] if surface else np.full(len(V), np.nan)
+        cols = {METRIC_COLUMNS[k]: errs[k].get(method, nan) for k in METRIC_COLUMNS}
+        cols["error_cm"] = cols[METRIC_COLUMNS[exp.primary_metric]]
         for f in range(len(V)):
             rows.append({"subject": subject, "take": take, "frame": f, "category": cats[f], "tracked": bool(tracked[f]),
-                         "method": method, "error_cm": float(e[f]), "surface_error_cm": float(es[f])})
+                         "method": method, **{k: float(v[f]) for k, v in cols.items()}})
     return pd.DataFrame(rows)

@@ -14,7 +14,8 @@ import numpy as np
 import pandas as pd
 
 from liplab.errors import InputError
-from liplab.evaluation.experiments import Experiment, ModelSpec, frame_errors, standard_specs, test_takes
+from liplab.evaluation.experiments import (METRIC_COLUMNS, METRIC_LABELS, Experiment, ModelSpec, frame_errors,
+                                           standard_specs, test_takes)
 from liplab.evaluation.metrics import bootstrap_ci, paired_bootstrap
 from liplab.io_utils import atomic_write_text
 from liplab.log import log
@@ -110,26 +111,34 @@ def collect_errors(exp, pairs, methods, specs, *, surface=True) -> pd.DataFrame:
 
 
 def summary_table(err: pd.DataFrame, methods, *, by: str | None = None, seed: int = 0) -> pd.DataFrame:
+    """Mean ± std and bootstrap 95% interval of the primary metric (``error_cm``) per method (and
+    group), beside the means of every metric (true correspondence, surface, registration-based)."""
     rows = []
     err = err[err["tracked"]]
     groups = [("all", err)] if by is None else [("all", err)] + list(err.groupby(by))
     for g, sub in groups:
         for m in methods:
-            v = sub.loc[sub["method"] == m, "error_cm"].to_numpy()
-            vs = sub.loc[sub["method"] == m, "surface_error_cm"].to_numpy()
+            rows_m = sub[sub["method"] == m]
+            v = rows_m["error_cm"].to_numpy()
+            v = v[np.isfinite(v)]
             if v.size == 0:
                 continue
             lo, hi = bootstrap_ci(v, seed=seed)
-            rows.append({(by or "group"): g, "method": m, "frames": int(v.size), "mean_cm": round(float(v.mean()), 4),
-                         "std_cm": round(float(v.std()), 4), "ci95_lo_cm": round(lo, 4), "ci95_hi_cm": round(hi, 4),
-                         "surface_mean_cm": round(float(np.nanmean(vs)), 4) if np.isfinite(vs).any() else np.nan})
+            row = {(by or "group"): g, "method": m, "frames": int(v.size), "mean_cm": round(float(v.mean()), 4),
+                   "std_cm": round(float(v.std()), 4), "ci95_lo_cm": round(lo, 4), "ci95_hi_cm": round(hi, 4)}
+            for metric, col in METRIC_COLUMNS.items():
+                x = rows_m[col].to_numpy() if col in rows_m else np.array([np.nan])
+                row[f"{metric}_mean_cm"] = round(float(np.nanmean(x)), 4) if np.isfinite(x).any() else np.nan
+            rows.append(row)
     return pd.DataFrame(rows)
 
 
-def ordering_checks(err: pd.DataFrame, claims: list[tuple[str, str, str]]) -> pd.DataFrame:
-    """Paired bootstrap on the same frames for claims (a, relation, b): '<' or '<=' or 'within15%'."""
+def ordering_checks(err: pd.DataFrame, claims: list[tuple[str, str, str]], *, column: str = "error_cm"
+                    ) -> pd.DataFrame:
+    """Paired bootstrap on the same frames for claims (a, relation, b): '<' or '<=' or 'within15%',
+    on the primary metric (``error_cm``) or another per-frame error column."""
     err = err[err["tracked"]]
-    piv = err.pivot_table(index=["subject", "take", "frame"], columns="method", values="error_cm")
+    piv = err.pivot_table(index=["subject", "take", "frame"], columns="method", values=column)
     rows = []
     for a, rel, b in claims:
         if a not in piv or b not in piv:
@@ -150,6 +159,27 @@ def ordering_checks(err: pd.DataFrame, claims: list[tuple[str, str, str]]) -> pd
     return pd.DataFrame(rows)
 
 
+def category_checks(err: pd.DataFrame, methods, *, base: str = "base") -> pd.DataFrame:
+    """Per category: each method's mean difference to ``base`` on the same frames (primary metric)
+    with its paired-bootstrap 95% interval; 'worse' when the whole interval is above 0."""
+    err = err[err["tracked"]]
+    rows = []
+    for cat, sub in err.groupby("category"):
+        piv = sub.pivot_table(index=["subject", "take", "frame"], columns="method", values="error_cm")
+        for m in methods:
+            if m == base or m not in piv or base not in piv:
+                continue
+            ab = piv[[m, base]].dropna()
+            if len(ab) < 2:
+                continue
+            lo, hi, _ = paired_bootstrap(ab[m].to_numpy(), ab[base].to_numpy())
+            rows.append({"category": cat, "method": m, "frames": len(ab),
+                         "diff_cm": round(float((ab[m] - ab[base]).mean()), 4), "ci95_lo_cm": round(lo, 4),
+                         "ci95_hi_cm": round(hi, 4),
+                         "verdict": "worse" if lo > 0 else ("better" if hi < 0 else "not different")})
+    return pd.DataFrame(rows)
+
+
 # ------------------------------------------------------------------------------ protocols
 def _shown(path) -> str:
     """``path`` relative to the working directory when it lies inside it (reports stay valid in a clone)."""
@@ -159,15 +189,31 @@ def _shown(path) -> str:
         return str(path)
 
 
-def _header(proto, ds, seconds=None):
+def metrics_note(exp) -> str:
+    """What each error column of a report is (which metric is primary on this dataset)."""
+    primary = METRIC_LABELS[exp.primary_metric]
+    why = ("the dataset knows the true correspondence (synthetic world): the only metric the method cannot have "
+           "learned" if exp.primary_metric == "true" else
+           "the dataset has no known correspondence, so the correspondence-free surface distance is primary")
+    return (f"**Metrics.** Errors are mean lip-region distances in cm after a per-frame rigid alignment on the "
+            f"mouth region. The primary metric is **{primary}** ({why}): `mean_cm`, the 95% bootstrap interval "
+            f"and every ordering use it. `true_mean_cm`: against the truth resampled through the world's known "
+            f"correspondence; `surface_mean_cm`: distance of the lip vertices to the HQ surface after rigid ICP "
+            f"(no correspondence at all); `registration_mean_cm`: against the truth resampled through liplab's own "
+            f"§4.1 registration — the training targets are built through the same embedding, so this metric "
+            f"rewards learning the registration back; it is the paper's protocol and is shown only to compare "
+            f"with the paper column.")
+
+
+def _header(proto, ds, seconds=None, exp=None):
     cmd = f"liplab evaluate {proto['protocol']} --dataset {_shown(ds.root)}"
     lines = [f"# {proto['title']}", "", proto.get("description", "").strip(), "",
              f"Regenerate: `{cmd}` (or `make reproduce`). Dataset: `{ds.root.name}` "
-             f"(profile {ds.provenance.get('profile', '?')}, seed {ds.provenance.get('seed', '?')}). "
-             f"Errors are mean lip-region distances in cm after a per-frame rigid alignment on the mouth region "
-             f"(metric a); 'surface' is the distance to the raw HQ surface after rigid ICP (metric b)."]
+             f"(profile {ds.provenance.get('profile', '?')}, seed {ds.provenance.get('seed', '?')})."]
     if seconds is not None:
         lines[-1] += f" Wall time {seconds:.0f} s."
+    if exp is not None:
+        lines += ["", metrics_note(exp)]
     return "\n".join(lines) + "\n"
 
 
@@ -187,12 +233,17 @@ def run_table1(proto, ds, exp):
     claims = [("ms", "<", "base"), ("ps", "<", "base"), ("gr", "<", "base"), ("ms", "<", "contour"),
               ("ps", "<", "contour"), ("gr", "<", "contour"), ("contour", "<=", "base"), ("gr", "within15%", "ms")]
     checks = ordering_checks(err, claims)
-    shown = main[["label", "frames", "mean_cm", "std_cm", "ci95_lo_cm", "ci95_hi_cm", "surface_mean_cm", "paper_cm"]]
+    surf = ordering_checks(err, [(m, "<", "base") for m in ("ms", "ps", "gr", "contour")], column="surface_cm")
+    worse = category_checks(err, methods)
+    shown = main[["label", "frames", "mean_cm", "std_cm", "ci95_lo_cm", "ci95_hi_cm", "true_mean_cm", "surface_mean_cm",
+                  "registration_mean_cm", "paper_cm"]]
     md = ["## Tracking error (all test frames of " + ", ".join(subjects) + ")", "", _md_table(shown), "",
-          proto.get("paper_note", ""), "", "## Orderings (paired bootstrap over the same frames, 95%)", "",
-          _md_table(checks), "", "## By category (mean cm)", "",
+          proto.get("paper_note", ""), "", "## Orderings (paired bootstrap over the same frames, 95%, primary metric)",
+          "", _md_table(checks), "", "## Orderings on the surface distance (correspondence-free)", "",
+          _md_table(surf), "", "## Categories made worse or better than Base (paired bootstrap, primary metric)", "",
+          _md_table(worse), "", "## By category (mean cm, primary metric)", "",
           _md_table(cat.pivot(index="category", columns="method", values="mean_cm").reset_index().round(3)), "",
-          "## By subject (mean cm)", "",
+          "## By subject (mean cm, primary metric)", "",
           _md_table(subj.pivot(index="subject", columns="method", values="mean_cm").reset_index().round(3))]
     table = pd.concat([main.assign(section="all"), cat.assign(section="category"), subj.assign(section="subject")],
                       ignore_index=True)
@@ -370,7 +421,7 @@ def run(name_or_path: str, dataset, *, reports: Path = Path("reports"), exp: Exp
     atomic_write_text(reports / f"{name}.csv", table.to_csv(index=False))
     if err is not None:
         atomic_write_text(reports / f"{name}_frames.csv", err.to_csv(index=False))
-    md = _header(proto, ds, time.perf_counter() - t0) + "\n" + body + "\n\n" + \
+    md = _header(proto, ds, time.perf_counter() - t0, exp if err is not None else None) + "\n" + body + "\n\n" + \
         f"Data: `{name}.csv`" + (f", per-frame errors `{name}_frames.csv`" if err is not None else "") + ".\n"
     atomic_write_text(reports / f"{name}.md", md)
     log(f"wrote {reports / (name + '.md')} and {reports / (name + '.csv')}")
@@ -393,10 +444,12 @@ def run_synth(proto, ds, exp):
     gen = json.loads(log_path.read_text()) if log_path.exists() else {}
     controls, cats, idents = {}, {}, {}
     for s in ds.subjects():
+        if not rec.subjects[s].train:
+            continue
         C, cc = [], []
         for t in ds.subject(s).takes():
             p = ds.root / s / "truth" / f"{t}.npz"
-            if t == "reference" or not p.exists():
+            if not t.startswith("train_") or not p.exists():
                 continue
             z = np.load(p, allow_pickle=False)
             C.append(z["controls"].astype(np.float64))
@@ -406,7 +459,10 @@ def run_synth(proto, ds, exp):
     floor = honesty.floor_table(idents, controls, cats, max_frames_per_category=int(proto.get("max_frames", 40)))
     per_cat = floor.groupby("category").apply(
         lambda g: pd.Series({"frames": int(g["frames"].sum()),
-                             "floor_cm": round(float(np.average(g["floor_cm"], weights=g["frames"])), 4)}),
+                             "floor_cm": round(float(np.average(g["floor_cm"], weights=g["frames"])), 4),
+                             "surface_floor_cm": round(float(np.average(g["surface_floor_cm"], weights=g["frames"])), 4),
+                             "surface_floor_icp_cm": round(float(np.average(g["surface_floor_icp_cm"],
+                                                                           weights=g["frames"])), 4)}),
         include_groups=False).reset_index()
     hard = per_cat[per_cat["category"].isin(HARD_CATEGORIES)]
     easy = per_cat[per_cat["category"].isin(EASY_CATEGORIES)]
@@ -417,12 +473,19 @@ def run_synth(proto, ds, exp):
           + ", ".join(f"{k} {v:.0f}" for k, v in secs.items()), "",
           "## The tracker's representational floor (best linear-model fit to the truth)", "",
           "Identity fitted once on the subject's neutral; 75 expression weights in [0, 1] per frame by bounded "
-          "least squares on the mouth region; error = mean lip-region vertex distance (cm), true correspondence. "
-          f"Up to {int(proto.get('max_frames', 40))} frames per subject and category (seeded subsample).", "",
+          "least squares on the mouth region. `floor_cm`: mean lip-region vertex distance of that fit to the truth "
+          "(true correspondence); `surface_floor_cm`: the same fit's mean lip distance to the HQ surface (no "
+          "correspondence: what of the floor is *shape*, not sliding); `surface_floor_icp_cm`: a lower bound of "
+          "the surface floor — the weights refitted by ICP against the HQ surface, so sliding costs nothing. "
+          f"Training subjects only (the world's difficulty is checked on training data, never on test takes); "
+          f"up to {int(proto.get('max_frames', 40))} frames per subject and category (seeded subsample).", "",
           _md_table(per_cat), "",
-          f"Hard categories (rolling, pucker, sticky): frame-weighted floor "
-          f"{np.average(hard['floor_cm'], weights=hard['frames']):.3f} cm; "
-          f"easy (neutral, speech): {np.average(easy['floor_cm'], weights=easy['frames']):.3f} cm.", "",
+          f"Hard categories (rolling, pucker, sticky), frame-weighted: floor "
+          f"{np.average(hard['floor_cm'], weights=hard['frames']):.3f} cm true correspondence, "
+          f"{np.average(hard['surface_floor_cm'], weights=hard['frames']):.3f} cm surface "
+          f"({np.average(hard['surface_floor_icp_cm'], weights=hard['frames']):.3f} cm with the ICP refit); "
+          f"easy (neutral, speech): {np.average(easy['floor_cm'], weights=easy['frames']):.3f} cm true, "
+          f"{np.average(easy['surface_floor_cm'], weights=easy['frames']):.3f} cm surface.", "",
           "## Per subject (cm)", "",
           _md_table(floor.pivot(index="category", columns="subject", values="floor_cm").round(3).reset_index()), "",
           "Contact sheet: `contact_sheet.png`."]
@@ -462,6 +525,16 @@ def run_front_end(proto, ds, exp):
 
 RUNNERS["front_end"] = run_front_end
 KNOWN_KEYS.update({"detectors", "inpaint_step", "tolerance_px", "contour_frames"})
+
+
+def _run_ladder(proto, ds, exp):
+    from liplab.evaluation.ladder import run_ladder
+
+    return run_ladder(proto, ds, exp)
+
+
+RUNNERS["ladder"] = _run_ladder
+KNOWN_KEYS.add("oracle_targets")
 
 
 # --------------------------------------------------------------------- per-take tasks (executor)
@@ -506,7 +579,7 @@ def _models_used(jobs, specs: dict) -> dict:
     return used
 
 
-def cluster_errors(exp, jobs, specs: dict, *, surface: bool = False, write: bool = False) -> list | None:
+def cluster_errors(exp, jobs, specs: dict, *, surface: bool = True, write: bool = False) -> list | None:
     """Per-frame error tables of ``jobs`` [(subject, take, methods, extra, columns)], one
     :func:`take_errors_task` per take on ``exp.executor``; None when the experiment has no cluster.
 

@@ -283,7 +283,7 @@ def register(source_V, source_F, target_V, target_F, source_landmarks, target_la
              stiffness=(1.0, 0.3, 0.1), landmark_weight: float = 100.0, data_weight: float = 1.0,
              max_distance: float | None = None, normal_threshold: float = 0.3,
              landmark_tolerance: float | None = None, min_landmarks: int = 3,
-             smoothness: str = "hessian") -> Registration:
+             smoothness: str = "hessian", curves=(), curve_reach: float | None = None) -> Registration:
     """Register a source mesh onto a target mesh from matching landmarks (paper §4.1).
 
     Parameters
@@ -291,7 +291,7 @@ def register(source_V, source_F, target_V, target_F, source_landmarks, target_la
     source_V, source_F : source mesh (e.g. tracker neutral C_0), ``(Ns, 3)``, ``(Ts, 3)``.
     target_V, target_F : target mesh (e.g. HQ neutral H_0), ``(Nt, 3)``, ``(Tt, 3)``.
     source_landmarks : ``(L,)`` source vertex ids or ``(L, 3)`` points on the source surface.
-    target_landmarks : ``(L, 3)`` matching points on the target surface.
+    target_landmarks : ``(L, 3)`` matching points on the target surface (rows of NaN: not used).
     stiffness : smoothness weight of each dense round (decreasing: ICP-style annealing). The
         first, landmark-only deformation uses ``stiffness[0]``. Weights are relative to the
         landmark and data terms, which are normalized per constraint.
@@ -300,6 +300,12 @@ def register(source_V, source_F, target_V, target_F, source_landmarks, target_la
     normal_threshold : reject pairs whose normals' dot product is below this.
     landmark_tolerance : landmark points farther than this from their mesh are an error
         (cm; default max(2 x mean edge length, 1% of the bounding-box diagonal)).
+    curves : matching lines of the two meshes, ``[(rows, points, weight), ...]``: ``rows`` (P, Ns)
+        sparse, points of a source line as combinations of source vertices (e.g.
+        :func:`liplab.geometry.lip_lines.iso_line`); ``points`` (Q, 3) samples of the same line on the
+        target. In every dense round each source line point is pulled (``weight`` per point,
+        relative to a dense constraint) to its nearest target line sample within ``curve_reach``
+        (cm; default 8 x target mean edge length): the lines slide along each other, not across.
 
     Raises InputError for invalid meshes, fewer than ``min_landmarks`` (>= 3) landmarks,
     collinear landmarks, mismatched counts or landmarks off their surface; SolveError if a
@@ -314,9 +320,14 @@ def register(source_V, source_F, target_V, target_F, source_landmarks, target_la
     tl = np.asarray(target_landmarks, dtype=np.float64) if np.ndim(target_landmarks) == 2 else None
     if tl is None or tl.shape[1] != 3:
         raise InputError(f"target landmarks must be (L, 3) points, got shape {np.shape(target_landmarks)}")
+    if len(source_landmarks) != len(tl):
+        raise InputError(f"{len(source_landmarks)} source landmarks but {len(tl)} target landmarks")
+    # a target landmark given as NaN is not used (e.g. a landmark that is no fixed surface point)
+    known = np.isfinite(tl).all(axis=1)
+    if not known.all():
+        tl = tl[known]
+        source_landmarks = np.asarray(source_landmarks)[known]
     L = len(tl)
-    if len(source_landmarks) != L:
-        raise InputError(f"{len(source_landmarks)} source landmarks but {L} target landmarks")
     if L < max(3, min_landmarks):
         raise InputError(f"registration needs at least {max(3, min_landmarks)} landmarks, got {L}")
     h_s, h_t = mean_edge_length(Vs, Fs), mean_edge_length(Vt, Ft)
@@ -343,9 +354,36 @@ def register(source_V, source_F, target_V, target_F, source_landmarks, target_la
     reg = sp.diags(np.where(iso, 1.0, 1e-9))
     Lmk = Bs.tocsr()
 
+    from scipy.spatial import cKDTree
+
+    curve_sets = []
+    for rows_c, pts_c, w_c in curves:
+        rows_c = sp.csr_matrix(rows_c)
+        pts_c = np.asarray(pts_c, np.float64)
+        if rows_c.shape[1] != n or pts_c.ndim != 2 or pts_c.shape[1] != 3 or len(pts_c) == 0:
+            raise InputError(f"registration curve: rows must be (P, {n}) and points (Q, 3) with Q > 0, got "
+                             f"{rows_c.shape} and {pts_c.shape}")
+        curve_sets.append((rows_c, cKDTree(pts_c), pts_c, float(w_c)))
+    reach = 8.0 * h_t if curve_reach is None else float(curve_reach)
+
+    def curve_terms(X):
+        """(A, b) of the line constraints at the current source positions (nearest target samples)."""
+        A = sp.csr_matrix((n, n))
+        b = np.zeros((n, 3))
+        for rows_c, tree, pts_c, w_c in curve_sets:
+            P = rows_c @ X
+            dist, j = tree.query(P)
+            keep = sp.diags((dist <= reach).astype(np.float64) * w_c)
+            A = A + rows_c.T @ keep @ rows_c
+            b = b + rows_c.T @ (keep @ (pts_c[j] - P))
+        return A, b
+
     def solve(X, stiff, rows=None, targets=None, weights=None):
         A = stiff * K + reg + landmark_weight * (Lmk.T @ Lmk)
         b = landmark_weight * (Lmk.T @ (tgt_lm - Lmk @ X))
+        if curve_sets and rows is not None:
+            Ac, bc = curve_terms(X)
+            A, b = A + Ac, b + bc
         if rows is not None:
             A = A + sp.diags(data_weight * weights)
             bd = np.zeros((n, 3))

@@ -140,8 +140,8 @@ CONTROLS = (
 CONTROL_INDEX = {name: i for i, name in enumerate(CONTROLS)}
 N_CONTROLS = len(CONTROLS)
 
-ROLL_IN_MAX = np.deg2rad(80.0)    # rotation of the lip cross-section at roll_in = 1
-ROLL_OUT_MAX = np.deg2rad(55.0)
+ROLL_IN_MAX = np.deg2rad(100.0)    # rotation of the lip cross-section at roll_in = 1
+ROLL_OUT_MAX = np.deg2rad(70.0)
 JAW_MAX = np.deg2rad(21.0)
 
 
@@ -375,6 +375,9 @@ def _evaluate_core(ident: Identity, ctrl: np.ndarray, u: np.ndarray, t: np.ndarr
     # compression bulges the skin just outside the lips
     bulge = np.exp(-((s - 0.70) / 0.10) ** 2) * (s < 1.0)
     z_prof = z_prof + 0.28 * press * ident.lip_softness * bulge * taper ** 0.5
+    # a lip rolled in pushes the skin above it forward (the red lip is folded in behind it)
+    skin_fold = np.exp(-((s - 0.66) / 0.09) ** 2) * (s < 1.0)
+    z_prof = z_prof + 0.50 * ident.lip_softness * g["roll_in"] ** 1.5 * skin_fold * taper ** 0.5
 
     # rolling: rotate the lip part of the profile about the hinge at the vermilion border
     s_h = g["s_hinge"]
@@ -462,11 +465,20 @@ def _lip_line(ident: Identity, ctrl: np.ndarray, u: np.ndarray) -> dict:
     x_line = W * cos
     bow = ident.cupid_bow * (np.exp(-(np.abs(x_line) - 0.55) ** 2 / 0.08) - 0.7 * np.exp(-x_line ** 2 / 0.04))
     h_side = upper * (ident.upper_height + bow) + lower * ident.lower_height
+    # A rolled-in lip is not the same lip turned: its red part disappears into the mouth, the lip
+    # thins and flattens against the teeth; a rolled-out lip everts and fills. How much depends on
+    # the person (softness, curl) and grows faster than linearly: a linear blendshape model, built on
+    # the generic identity, cannot follow this change of *shape* (only of position).
+    roll_in_amt = upper * _c(ctrl, "roll_in_upper") + lower * _c(ctrl, "roll_in_lower")
+    roll_out_amt = upper * _c(ctrl, "roll_out_upper") + lower * _c(ctrl, "roll_out_lower")
+    curl = 0.5 + 0.5 * ident.roll_curl
+    thin_roll = 1 - 0.70 * soft * curl * roll_in_amt ** 1.5 + 0.20 * soft * roll_out_amt ** 1.5
     thin = 1 - 0.32 * stretch_side - 0.22 * smile_side - 0.30 * press * soft + 0.30 * pucker
-    h = h_side * thin * (0.08 + 0.92 * taper ** 0.5)   # the commissure keeps a little thickness
+    h = h_side * thin * thin_roll * (0.08 + 0.92 * taper ** 0.5)   # the commissure keeps a little thickness
     f_side = upper * ident.upper_fullness + lower * ident.lower_fullness
     # a kiss bunches the lips: the pout grows with the lip's own fullness (identity x expression)
-    f = f_side * np.maximum(1 - 0.70 * press * soft - 0.35 * stretch_side + 0.75 * pucker + 0.15 * puff, 0.12)
+    f = f_side * np.maximum(1 - 0.70 * press * soft - 0.35 * stretch_side + 0.75 * pucker + 0.15 * puff
+                            - 0.90 * soft * curl * roll_in_amt ** 1.5 + 0.45 * soft * roll_out_amt ** 1.5, 0.12)
     f = f * taper ** 0.7
 
     # opening of the lip lines that is not jaw rotation (funnel, speech raisers / depressors)
@@ -503,6 +515,7 @@ def _lip_line(ident: Identity, ctrl: np.ndarray, u: np.ndarray) -> dict:
     nx, ny = 0.6 * cos, sin
     nrm = np.sqrt(nx ** 2 + ny ** 2)
     return dict(upper=upper, cos=cos, sin=sin, taper=taper, h=h, f=f, x_line=x_line, y_line=y_line,
+                roll_in=roll_in_amt,
                 alpha=alpha, rho_min=rho_min, rho_b=rho_b, z_b=z_b, rx=nx / nrm, ry=ny / nrm,
                 s_hinge=np.full_like(h, s_hinge))
 
@@ -550,10 +563,10 @@ def _sticky_displacement(ident, ctrl, u, t):
     jaw = ctrl[:, CONTROL_INDEX["jaw_open"]][:, None]
     sticky = ctrl[:, CONTROL_INDEX["sticky"]][:, None]
     x_rel = np.cos(2 * np.pi * u)[None, :]
-    half_width = np.maximum((0.78 - 0.55 * jaw) * ident.lip_softness, 0.06)
+    half_width = np.maximum((0.90 - 0.50 * jaw) * ident.lip_softness, 0.06)
     kappa = sticky * (1 - _smoothstep(0.6 * half_width, half_width, np.abs(x_rel)))
     s = t[None, :] / T_MOUTH
-    w_glue = np.where(s <= S_INNER + 0.04, 1.0, 1 - _smoothstep(S_INNER + 0.04, S_BORDER - 0.02, s))
+    w_glue = np.where(s <= S_INNER + 0.08, 1.0, 1 - _smoothstep(S_INNER + 0.08, S_BORDER + 0.06, s))
     w_glue = w_glue * (s <= 1.0)
     return 0.5 * (kappa * w_glue)[..., None] * (partner - own)
 

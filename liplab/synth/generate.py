@@ -186,7 +186,9 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
     n = len(C)
     cams = cameras_for(rec, spec, _rng(rec, *spec.seed, 2))
     lighting = lighting_preset(spec.lighting, _rng(rec, *spec.seed, 3))
-    tattoo = bool(cond.get("tattoo", spec.condition == "studio")) and spec.kind != "reference"
+    # Only training takes carry the tattoo (it serves the HQ tracking of the studio capture): a test or
+    # outdoor take is filmed as a real test video would be, so no test-time stage needs its truth.
+    tattoo = bool(cond.get("tattoo", spec.condition == "studio")) and spec.kind == "train"
     clean_tex, tattoo_tex = textures
     sensor = SENSORS["phone" if spec.condition == "outdoor" else "studio"]
     # A real 68-point detector is off by 3-5% of the inter-ocular distance (~210 px here; normalized
@@ -198,6 +200,13 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
     L3_neutral = fm.evaluate_points(ident, np.zeros((1, fm.N_CONTROLS)), world.landmark_params)[0]
     render_rng = _rng(rec, *spec.seed, 5)
     render_cams = list(cams) if (spec.kind == "reference" and rec.sizes["rig_images"]) else [MONO]
+    # The reference capture's 68 landmarks are detected in its face views and triangulated by the
+    # correspondence stage (no true 3D landmark leaves the world). A 68-point detector needs the whole
+    # face, so the lip close-ups get none; on these still studio frames it is off by ~2 px of noise
+    # and a per-landmark bias of up to 4 px (~3% of the ~100 px inter-ocular distance of a face view).
+    rig_detectors = {c: LandmarkDetector(_rng(rec, *spec.seed, 6, ci), n, sigma_px=2.0, drift_px=4.0)
+                     for ci, c in enumerate(render_cams) if c != MONO and c.startswith("face_")}
+    rig_landmarks = {c: np.empty((n, 68, 2)) for c in rig_detectors}
     H = np.empty((n, world.hq.n_vertices, 3), np.float32)
     landmarks = np.empty((n, 68, 2))
     assets = {c: [] for c in render_cams}
@@ -228,6 +237,9 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
                         _write_label_png(subject_dir / "truth" / "labels" / cam_name / stem, res.labels)
                         if res.clean is not None:
                             _write_png(subject_dir / "truth" / "clean" / cam_name / stem, res.clean)
+                if cam_name in rig_detectors:
+                    with timer.stage("landmarks+contours"):
+                        rig_landmarks[cam_name][f] = rig_detectors[cam_name].detect(f, cam.project(L3[k]), res.labels)
                 if cam_name == MONO:
                     with timer.stage("landmarks+contours"):
                         neutral_px = cams[MONO].project(apply_pose(poses[f], L3_neutral))
@@ -241,6 +253,8 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
         for cam_name, paths in assets.items():
             take.write_assets(cam_name, "frame", paths)
         take.write_frame_data(f"Capture/Cameras/{MONO}", "landmarks", landmarks.astype(np.float32), allow_nan=True)
+        for cam_name, lm in rig_landmarks.items():
+            take.write_frame_data(f"Capture/Cameras/{cam_name}", "landmarks", lm.astype(np.float32), allow_nan=True)
         take.set_categories(cats)
         take.write_attribute("", "lighting", spec.lighting)
         take.write_attribute("", "condition", spec.condition)
@@ -357,8 +371,9 @@ def generate_take_task(recipe_path: str, profile: str, root: str, subject: str, 
     take = subj.create_take(spec.name, fps=rec.fps, overwrite=True)
     info = generate_take(world, Path(root) / subject, take, spec, sub.identity, textures, timer, si)
     if spec.kind == "reference":
-        L3 = fm.evaluate_points(sub.identity, fm.controls(**REFERENCE_CONTROLS)[None], world.landmark_params)[0]
-        subj.write_reference(info["H_ref"], world.hq.faces, uv=world.hq.corner_uv, landmarks=L3,
+        # no 3D landmarks: the correspondence stage triangulates the reference take's detections
+        # (the true ones stay in truth/reference.npz, for evaluation)
+        subj.write_reference(info["H_ref"], world.hq.faces, uv=world.hq.corner_uv,
                              mouth_mask=world.hq.mouth_vertices(), extra={"lip_vertices": world.hq.lip_vertices()})
         subj.write_arrays("truth_identity", {
             "shape": sub.identity.as_vector(), "style": np.array([getattr(sub.identity, k) for k in fm.STYLE_PARAMS])})

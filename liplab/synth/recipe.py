@@ -42,7 +42,7 @@ class TakeSpec:
 
     subject: str
     name: str
-    kind: str                 # "reference" | "train" | "test" | "outdoor"
+    kind: str                 # "reference" | "train" | "test" | "outdoor" | "calibration"
     families: list[str]
     n_frames: int
     condition: str            # "studio" | "outdoor"
@@ -167,4 +167,10 @@ def take_plan(rec: Recipe) -> list[TakeSpec]:
             for ti, lt in enumerate(out_light):
                 plan.append(TakeSpec(name, f"outdoor_{ti + 1:02d}", "outdoor", test_mix[(ti + 1) % len(test_mix)],
                                      sz["outdoor_frames"], "outdoor", lt, (si, 3, ti)))
+            if sub.train:
+                # calibration takes in each outdoor light: labelled, never evaluated (the outdoor contour
+                # detectors learn from them, not from the outdoor takes they are measured on)
+                for ti, lt in enumerate(out_light):
+                    plan.append(TakeSpec(name, f"calib_{lt}", "calibration", test_mix[ti % len(test_mix)],
+                                         max(8, sz["outdoor_frames"] // 2), "outdoor", lt, (si, 4, ti)))
     return plan

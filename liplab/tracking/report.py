@@ -134,13 +134,18 @@ def report(dataset_root: str | os.PathLike, *, model=None, settings=None) -> tup
              f"Dataset `{dataset_root}`; tracker error = mean distance over the tracker model's lip vertices "
              f"between C_f and the truth resampled at the tracker vertices (true correspondence), after a "
              f"per-frame rigid alignment on the mouth region; untracked frames ({untracked}) excluded. "
-             f"Paper's base tracker: {PAPER_BASE} cm; target 0.2–0.6 cm on the test takes, larger on "
-             f"{'/'.join(HARD)} than on {'/'.join(EASY)} frames.", ""]
+             f"Paper's base tracker: {PAPER_BASE} cm; the world's difficulty target (0.2–0.6 cm, larger on "
+             f"{'/'.join(HARD)} than on {'/'.join(EASY)} frames) is checked on the *training* takes — the "
+             f"world is never tuned on the test takes, whose error is reported for information.", ""]
+    train_all = cell("train", "all")
+    if train_all is not None:
+        verdict = "within" if 0.2 <= train_all.mean_cm <= 0.6 else "**outside**"
+        lines.append(f"- Training takes: **{train_all.mean_cm:.3f} ± {train_all.std_cm:.3f} cm** over "
+                     f"{int(train_all.frames)} frames ({verdict} the 0.2–0.6 cm target).")
     test_all = cell("test", "all")
     if test_all is not None:
-        verdict = "within" if 0.2 <= test_all.mean_cm <= 0.6 else "**outside**"
-        lines.append(f"- Test takes: **{test_all.mean_cm:.3f} ± {test_all.std_cm:.3f} cm** over "
-                     f"{int(test_all.frames)} frames ({verdict} the 0.2–0.6 cm target).")
+        lines.append(f"- Test takes: {test_all.mean_cm:.3f} ± {test_all.std_cm:.3f} cm over "
+                     f"{int(test_all.frames)} frames.")
         per = frames[frames.tracked & (frames.kind == "test")].groupby("subject")["error_cm"].mean()
         if len(per) > 1:
             lines.append("- Test takes per subject (mean cm): " + ", ".join(f"{k} {v:.3f}" for k, v in per.items())
