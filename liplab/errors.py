@@ -14,8 +14,11 @@ class LiplabError(Exception):
         super().__init__(" ".join(str(message).split()))
 
 
-class InputError(LiplabError):
-    """Input data (files, arrays, parameters) is missing, malformed or inconsistent."""
+class InputError(LiplabError, ValueError):
+    """Input data (files, arrays, parameters) is missing, malformed or inconsistent.
+
+    Also a :class:`ValueError`, as scikit-learn and numpy code expects of bad input (the regressors
+    are scikit-learn estimators)."""
 
 
 class SolveError(LiplabError):

@@ -42,9 +42,12 @@ expression in N×N quantities (no refit, no n_val × D prediction per λ).
 
 from __future__ import annotations
 
+import re
 from typing import Iterable, Sequence
 
 import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.utils.validation import check_is_fitted, validate_data
 
 from liplab.errors import InputError, SolveError
 
@@ -232,7 +235,35 @@ def _ridge_fit(design: np.ndarray, Y: np.ndarray, lam: float) -> tuple[np.ndarra
 
 # --------------------------------------------------------------------------- estimators
 
-class RBFNetwork:
+def _validated(est, X, Y=None, *, reset: bool):
+    """scikit-learn's input validation (2-D finite numeric X, consistent ``n_features_in_``; Y numeric,
+    its dtype kept so float32 targets are not copied), with its value errors as one-line InputErrors
+    that name the first bad frame (a wrong *type*, e.g. an object that is no number, stays a TypeError)."""
+    try:
+        if Y is None:
+            return validate_data(est, X, reset=reset, dtype=np.float64)
+        return validate_data(est, X, Y, reset=reset, multi_output=True, y_numeric=True, dtype=np.float64)
+    except InputError:
+        raise
+    except ValueError as err:
+        # one line: no array dump (scikit-learn quotes the offending array in some messages)
+        msg = re.sub(r":? ?array=\[.*?\]\.?", ".", " ".join(str(err).split()))
+        if "NaN" in msg or "infinity" in msg:
+            for name, arr in (("X", X), ("Y", Y)):
+                if arr is None:
+                    continue
+                a = np.asarray(arr, dtype=np.float64)
+                bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+                if bad.any():
+                    msg += (f" {name} has non-finite values in {int(bad.sum())} frame(s) (first: row "
+                            f"{int(np.flatnonzero(bad)[0])}); skip untracked frames before fitting or predicting")
+                    break
+        elif "0 sample(s)" in msg:
+            msg += " (no frames: empty training set?)"
+        raise InputError(msg) from None
+
+
+class RBFNetwork(RegressorMixin, BaseEstimator):
     """Gaussian RBF network with ridge-fitted linear output layer (paper Eq. 3–4).
 
     ``r(f) = Σ_n w_n φ_n(f) + b`` with ``φ_n(f) = exp(−||p_n − s(f)||² / (M σ²))``,
@@ -240,6 +271,10 @@ class RBFNetwork:
     module docstring for why the distance is divided by M), the prototypes p_n
     are the standardized training rows chosen by :func:`prototype_indices`, the
     weights minimize ``Σ ||r(f) − y||² + λ Σ ||w_n||²`` and b is not penalized.
+
+    A scikit-learn estimator (``get_params``/``set_params``/``clone`` from
+    :class:`~sklearn.base.BaseEstimator`; ``score`` is R²). ``Y`` may be 1-D
+    (one output) or (n, D).
 
     Fitted attributes: ``mean_``, ``scale_`` (M,), ``prototypes_`` (N, M)
     standardized, ``weights_`` (N, D) (float32 unless Y was float64),
@@ -254,20 +289,10 @@ class RBFNetwork:
         self.prototype_stride = prototype_stride
         self.standardize = standardize
 
-    def get_params(self, deep: bool = True) -> dict:
-        return {"sigma": self.sigma, "lam": self.lam, "prototype_stride": self.prototype_stride,
-                "standardize": self.standardize}
-
-    def set_params(self, **params) -> "RBFNetwork":
-        for key, value in params.items():
-            if key not in self.get_params():
-                raise InputError(f"RBFNetwork has no parameter '{key}'")
-            setattr(self, key, value)
-        return self
-
-    def __repr__(self) -> str:
-        return (f"RBFNetwork(sigma={self.sigma}, lam={self.lam}, prototype_stride={self.prototype_stride}, "
-                f"standardize={self.standardize})")
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True      # all 9T outputs share one system
+        return tags
 
     # -- fitting
     def fit(self, X, Y, groups=None) -> "RBFNetwork":
@@ -275,8 +300,11 @@ class RBFNetwork:
         prototypes per clip (see :func:`prototype_indices`). Returns self."""
         sigma = _positive(self.sigma, "sigma")
         lam = _positive(self.lam, "lam")
-        X = _as_features(X)
-        Y = _as_targets(Y, X.shape[0])
+        if Y is None:
+            raise InputError(f"{type(self).__name__} requires y to be passed, but the target y is None")
+        X, Y = _validated(self, X, Y, reset=True)
+        self._y_1d = Y.ndim == 1
+        Y = _as_targets(Y.reshape(-1, 1) if self._y_1d else Y, X.shape[0])
         self.mean_, self.scale_ = _standardization(X, bool(self.standardize))
         Xs = (X - self.mean_) / self.scale_
         self.prototypes_ = Xs[prototype_indices(X.shape[0], self.prototype_stride, groups)].copy()
@@ -286,14 +314,13 @@ class RBFNetwork:
         return self
 
     def _check_fitted(self) -> None:
-        if not hasattr(self, "weights_"):
-            raise InputError("RBFNetwork is not fitted yet (call fit or from_arrays first)")
+        check_is_fitted(self, "weights_")
 
     # -- inference
     def design(self, X) -> np.ndarray:
         """Gaussian activations (n, N) float64 of features X (n, M)."""
         self._check_fitted()
-        X = _as_features(X, n_features=self.n_features_in_)
+        X = _validated(self, X, reset=False)
         return _gaussian_design((X - self.mean_) / self.scale_, self.prototypes_, float(self.sigma))
 
     def predict(self, X) -> np.ndarray:
@@ -301,13 +328,14 @@ class RBFNetwork:
         Phi = self.design(X)
         out = Phi.astype(self.weights_.dtype) @ self.weights_
         out += self.bias_.astype(out.dtype)
-        return out.astype(np.float32, copy=False)
+        out = out.astype(np.float32, copy=False)
+        return out[:, 0] if getattr(self, "_y_1d", False) else out
 
     def prototype_distance(self, X) -> np.ndarray:
         """Per-frame out-of-distribution score (n,): RMS per-feature distance (in training
         standard deviations, the same scale as σ) to the nearest prototype."""
         self._check_fitted()
-        X = _as_features(X, n_features=self.n_features_in_)
+        X = _validated(self, X, reset=False)
         Xs = (X - self.mean_) / self.scale_
         P = self.prototypes_
         sq = np.einsum("ij,ij->i", Xs, Xs)[:, None] + np.einsum("ij,ij->i", P, P)[None, :] - 2.0 * (Xs @ P.T)
@@ -343,13 +371,14 @@ class RBFNetwork:
         return net
 
 
-class AffineRegressor:
+class AffineRegressor(RegressorMixin, BaseEstimator):
     """Affine baseline ``y = A f + b`` with ridge (Tikhonov) penalty λ||A||² (paper: λ = 2.0).
 
     With ``standardize`` (default) the penalty applies to the coefficients of
     the standardized features, i.e. this equals ``Ridge(alpha=λ)`` fitted on
     ``(X − mean_) / scale_``; ``coef_`` (D, M) and ``intercept_`` (D,) are then
     expressed for the *raw* features: ``predict(X) = X @ coef_.T + intercept_``.
+    A scikit-learn estimator, like :class:`RBFNetwork`.
     """
 
     kind = "affine"
@@ -358,24 +387,19 @@ class AffineRegressor:
         self.lam = lam
         self.standardize = standardize
 
-    def get_params(self, deep: bool = True) -> dict:
-        return {"lam": self.lam, "standardize": self.standardize}
-
-    def set_params(self, **params) -> "AffineRegressor":
-        for key, value in params.items():
-            if key not in self.get_params():
-                raise InputError(f"AffineRegressor has no parameter '{key}'")
-            setattr(self, key, value)
-        return self
-
-    def __repr__(self) -> str:
-        return f"AffineRegressor(lam={self.lam}, standardize={self.standardize})"
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True
+        return tags
 
     def fit(self, X, Y, groups=None) -> "AffineRegressor":
         """Fit on features X (n, M) and targets Y (n, D); ``groups`` is accepted and ignored."""
         lam = _positive(self.lam, "lam")
-        X = _as_features(X)
-        Y = _as_targets(Y, X.shape[0])
+        if Y is None:
+            raise InputError(f"{type(self).__name__} requires y to be passed, but the target y is None")
+        X, Y = _validated(self, X, Y, reset=True)
+        self._y_1d = Y.ndim == 1
+        Y = _as_targets(Y.reshape(-1, 1) if self._y_1d else Y, X.shape[0])
         self.mean_, self.scale_ = _standardization(X, bool(self.standardize))
         W, b = _ridge_fit((X - self.mean_) / self.scale_, Y, lam)  # W (M, D) on standardized features
         # back to raw features: x_s @ W + b = x @ (W / scale) + (b − (mean/scale) @ W)
@@ -387,16 +411,16 @@ class AffineRegressor:
         return self
 
     def _check_fitted(self) -> None:
-        if not hasattr(self, "coef_"):
-            raise InputError("AffineRegressor is not fitted yet (call fit or from_arrays first)")
+        check_is_fitted(self, "coef_")
 
     def predict(self, X) -> np.ndarray:
         """Predicted targets (n, D) float32 for features X (n, M)."""
         self._check_fitted()
-        X = _as_features(X, n_features=self.n_features_in_)
+        X = _validated(self, X, reset=False)
         out = X.astype(self.coef_.dtype) @ self.coef_.T
         out += self.intercept_.astype(out.dtype)
-        return out.astype(np.float32, copy=False)
+        out = out.astype(np.float32, copy=False)
+        return out[:, 0] if getattr(self, "_y_1d", False) else out
 
     def to_arrays(self, prefix: str = "") -> dict[str, np.ndarray]:
         self._check_fitted()

@@ -305,17 +305,20 @@ def test_sweeps_reject_nan():
 
 @pytest.mark.parametrize("est", [RBFNetwork(), AffineRegressor()])
 def test_empty_and_inconsistent_inputs(est):
+    from sklearn.exceptions import NotFittedError
+
     with pytest.raises(InputError, match="no frames"):
         est.fit(np.zeros((0, 5)), np.zeros((0, 3)))
     X, Y = make_data(seed=21)
     with pytest.raises(InputError, match="150"):
         est.fit(X, Y[:-1])
-    with pytest.raises(InputError, match="2-D"):
+    with pytest.raises(InputError, match="Expected 2D array, got 1D array instead. Reshape") as err:
         est.fit(X[:, 0], Y)
-    with pytest.raises(InputError, match="not fitted"):
+    assert "\n" not in str(err.value) and len(str(err.value)) < 300
+    with pytest.raises(NotFittedError):
         type(est)().predict(X)
     est.fit(X, Y)
-    with pytest.raises(InputError, match="6 features per frame but the model was fitted on 7"):
+    with pytest.raises(InputError, match="X has 6 features, but .* is expecting 7 features"):
         est.predict(X[:, :6])
     with pytest.raises(InputError, match="lam must be a positive"):
         type(est)(lam=0.0).fit(X, Y)
@@ -356,3 +359,23 @@ def test_prototype_stride_grid_caps_the_prototype_count():
     assert prototype_strides(50, 3) == [3] and prototype_strides(50, [4, 2]) == [4, 2]
     with pytest.raises(InputError, match="positive integer"):
         prototype_strides(50, 0)
+
+
+@pytest.mark.parametrize("est", [RBFNetwork(prototype_stride=1), AffineRegressor()])
+def test_scikit_learn_estimator_contract(est):
+    """The regressors are scikit-learn estimators: every check of check_estimator passes (params
+    stored unchanged in __init__, clone, input validation, n_features_in_, NotFittedError, ...)."""
+    import warnings
+
+    from sklearn.base import clone
+    from sklearn.utils.estimator_checks import check_estimator
+
+    # predictions are float32 by design (9T ≈ 90,000 outputs per frame): the one check that wants float64
+    expected = {"check_regressor_multioutput": "float32 predictions (memory of the 9T-output layer)"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        results = check_estimator(est, on_fail=None, expected_failed_checks=expected)
+    failed = [r["check_name"] for r in results if r["status"] == "failed"]
+    assert not failed, failed
+    assert sum(r["status"] == "passed" for r in results) >= 45
+    assert clone(est).get_params() == est.get_params()
