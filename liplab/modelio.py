@@ -34,6 +34,20 @@ FORMAT = "liplab-model"
 FORMAT_VERSION = 1
 META_KEY = "__meta__"
 _RESERVED = ("format", "format_version", "liplab_version")
+# What a model of a given ``kind`` needs to be usable: checked on load, so a damaged or hand-edited file is
+# refused in one line naming what is missing instead of failing deep inside the stage that uses it.
+# (liplab.correction.CorrectionModel.save writes these; the regressor's own arrays, prefix ``reg_``, are
+# checked by liplab.regress when it reads them.)
+REQUIRED = {
+    "liplab-correction": {
+        "meta": {"regressor": ("rbf", "affine"), "feature_set": None, "rotation_compensation": None,
+                 "prototype_stride": None, "pca_keep": None, "reach_iod": None, "params": None,
+                 "topology_hash": None, "n_train": None, "train_groups": None},
+        "arrays": ("face_mask", "fx_pca_vertices", "fx_pca_components", "fx_pca_energy", "fx_on", "fx_out",
+                   "fx_normal"),
+        "arrays_if": {("regressor", "affine"): ("ood_prototypes",)},
+    },
+}
 
 
 def _json_default(obj):
@@ -89,19 +103,7 @@ def load_model(path, *, expect: dict | None = None) -> tuple[dict[str, np.ndarra
     the message names the key and both values.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"model file not found: {path}")
-    try:
-        z = np.load(path, allow_pickle=False)
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise InputError(f"{path} is a single .npy array, not a liplab model (.npz)")
-        with z:
-            arrays = {name: z[name] for name in z.files}
-    except InputError:
-        raise
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
-        # ValueError also covers object arrays, which allow_pickle=False refuses to load.
-        raise InputError(f"{path} is not a readable liplab model file ({type(err).__name__}: {err})") from None
+    arrays = read_npz(path, "liplab model file")
     if META_KEY not in arrays:
         raise InputError(f"{path} has no liplab model metadata (not written by liplab?)")
     raw = arrays.pop(META_KEY)
@@ -116,6 +118,7 @@ def load_model(path, *, expect: dict | None = None) -> tuple[dict[str, np.ndarra
     if meta.get("format_version") != FORMAT_VERSION:
         raise InputError(f"{path} has model format version {meta.get('format_version')!r} but this liplab reads "
                          f"version {FORMAT_VERSION} (retrain the model with this version)")
+    _check_required(path, arrays, meta)
     for key, want in (expect or {}).items():
         # compare in JSON form: tuples become lists, numpy scalars plain numbers, as when saved
         want_j = json.loads(json.dumps(want, default=_json_default))
@@ -124,6 +127,73 @@ def load_model(path, *, expect: dict | None = None) -> tuple[dict[str, np.ndarra
         if meta[key] != want_j:
             raise InputError(f"{path}: model {key} is {_short(meta[key])} but {_short(want_j)} is expected")
     return arrays, meta
+
+
+def _check_required(path: Path, arrays: dict, meta: dict) -> None:
+    spec = REQUIRED.get(meta.get("kind"))
+    if spec is None:
+        return
+    for key, allowed in spec["meta"].items():
+        if key not in meta:
+            raise InputError(f"{path}: model metadata has no '{key}' (damaged or not written by liplab train)")
+        if allowed is not None and meta[key] not in allowed:
+            raise InputError(f"{path}: model {key} is {_short(meta[key])}; expected one of {', '.join(allowed)}")
+    need = list(spec["arrays"])
+    for (key, value), extra in spec.get("arrays_if", {}).items():
+        if meta.get(key) == value:
+            need += extra
+    missing = [a for a in need if a not in arrays]
+    if missing:
+        raise InputError(f"{path}: model has no array(s) {', '.join(missing)} (damaged or not written by "
+                         f"liplab train)")
+    for name in need:
+        a = arrays[name]
+        if a.dtype.kind not in "biuf" or (a.dtype.kind == "f" and not np.isfinite(a).all()):
+            raise InputError(f"{path}: model array '{name}' must be finite numbers (got dtype {a.dtype})")
+    if arrays["face_mask"].ndim != 1 or arrays["face_mask"].size == 0 if "face_mask" in arrays else False:
+        raise InputError(f"{path}: model array 'face_mask' must be a non-empty 1-D mask")
+
+
+def read_npz(path, what: str = "NPZ file") -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` file ``path``, never unpickling anything; InputError (one line) saying
+    what is wrong: missing, empty, a pickle or a single .npy instead of an NPZ, not a zip archive at all,
+    truncated or corrupt, or an array of Python objects (which only pickle can load)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{what} not found: {path}")
+    if not path.is_file():
+        raise InputError(f"{what} {path} is not a file")
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as err:
+        raise InputError(f"{what} {path} cannot be read ({err.strerror or type(err).__name__})") from None
+    if not head:
+        raise InputError(f"{what} is empty: {path}")
+    if head.startswith(b"\x93NUMPY"):
+        raise InputError(f"{what} {path} is a single .npy array, not an .npz archive of named arrays")
+    if head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05"):
+        raise InputError(f"{what} {path} is a Python pickle, which liplab never loads (save the arrays with "
+                         f"numpy.savez)")
+    if not head.startswith((b"PK\x03\x04", b"PK\x05\x06")):
+        raise InputError(f"{what} {path} is not an NPZ file (not a zip archive of .npy arrays)")
+    arrays = {}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            for name in z.files:
+                try:
+                    arrays[name] = z[name]
+                except ValueError as err:
+                    if "allow_pickle" in str(err):
+                        raise InputError(f"{what} {path}: array '{name}' holds Python objects (pickled data), "
+                                         f"which liplab never loads; store numeric arrays") from None
+                    raise
+    except InputError:
+        raise
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error, NotImplementedError) as err:
+        msg = " ".join(str(err).split())[:120]
+        raise InputError(f"{path} is not a readable {what} (truncated or corrupt; {type(err).__name__}: {msg})") from None
+    return arrays
 
 
 def _short(value) -> str:

@@ -100,7 +100,8 @@ def test_signal_while_reading_meshes(tmp_path, sig):
 def test_signal_while_writing_take(tmp_path, sig):
     path, before, pts = _old_take(tmp_path)
     F, V = 1200, 10000  # ~140 MB take: writing it takes a noticeable fraction of a second
-    big = np.broadcast_to(np.arange(V * 3, dtype=np.float32).reshape(1, V, 3), (F, V, 3))
+    # (random points: points on one line would make every triangle degenerate, which convert refuses)
+    big = np.broadcast_to(np.random.default_rng(2).standard_normal((1, V, 3)).astype(np.float32), (F, V, 3))
     np.savez(tmp_path / "big.npz", points=big, faces=np.arange(3 * (V // 3)).reshape(-1, 3))
     proc = _start(["convert", "npz", tmp_path / "big.npz", "--dataset", "ds", "--subject", "S1", "--take",
                    "T1", "--overwrite"], tmp_path)

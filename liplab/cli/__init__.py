@@ -7,8 +7,11 @@ file. Command modules import heavy libraries (USD, Open3D) inside ``run`` so
 ``liplab --help`` stays fast.
 
 Errors: a :class:`~liplab.errors.LiplabError` becomes one line on stderr and
-exit status 2; Ctrl-C exits with 130; anything unexpected is reported in one
-line as an internal error (``LIPLAB_DEBUG=1`` shows the traceback).
+exit status 2, and so does a failure of the file system (permission denied, disk
+full, read-only mount: an ``OSError``); Ctrl-C and kill (SIGTERM) exit with 130
+after the same clean unwinding (temporary files and staging folders removed);
+anything unexpected is reported in one line as an internal error
+(``LIPLAB_DEBUG=1`` shows the traceback).
 """
 
 from __future__ import annotations
@@ -55,13 +58,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _term(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    # kill (SIGTERM) unwinds like Ctrl-C: temporary files and staging folders are removed on the way out
+    try:
+        old_term = signal.signal(signal.SIGTERM, _term)
+    except ValueError:  # not the main thread (embedded use): leave signals alone
+        old_term = None
     try:
         return int(args._run(args) or 0)
     except LiplabError as err:
         print(f"liplab: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # the file system refused (permissions, space, read-only): the user can act
+        where = f" ({err.filename})" if err.filename else ""
+        reason = err.strerror or " ".join(str(err).split()) or type(err).__name__
+        print(f"liplab: error: {reason}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("liplab: interrupted; nothing was left half-written", file=sys.stderr)
@@ -73,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"liplab: internal error: {type(err).__name__}: {msg} (set LIPLAB_DEBUG=1 for a traceback)",
               file=sys.stderr)
         return 3
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -124,44 +124,28 @@ def _frames(spec: str | None):
 
 
 def run(args) -> int:
-    import signal
-
     from liplab.dataset import convert
     from liplab.log import log
 
-    # kill (SIGTERM) gets the same clean unwinding as Ctrl-C: temporary files are removed and the previous
-    # take stays in place.
-    def _term(signum, frame):
-        raise KeyboardInterrupt
+    common = dict(dataset=args.dataset, subject=args.subject, take=args.take)
+    if args.what == "export-mesh":
+        from liplab.dataset import Dataset
 
-    try:
-        old = signal.signal(signal.SIGTERM, _term)
-    except ValueError:  # not the main thread (embedded use): leave signals alone
-        old = None
-    try:
-        common = dict(dataset=args.dataset, subject=args.subject, take=args.take)
-        if args.what == "export-mesh":
-            from liplab.dataset import Dataset
-
-            take = Dataset.open(args.dataset).subject(args.subject).take(args.take)
-            a, b = _frames(args.frames)
-            summary = convert.export_mesh(take, args.which, args.out, fmt=args.format, start=a, stop=b,
-                                          overwrite=args.overwrite)
+        take = Dataset.open(args.dataset).subject(args.subject).take(args.take)
+        a, b = _frames(args.frames)
+        summary = convert.export_mesh(take, args.which, args.out, fmt=args.format, start=a, stop=b,
+                                      overwrite=args.overwrite)
+    else:
+        rules = dict(add=args.add, overwrite=args.overwrite, fps=args.fps, start=args.start)
+        if args.what == "meshes":
+            summary = convert.convert_meshes(args.folder, which=args.which, units=args.units,
+                                             triangulate=args.triangulate, **common, **rules)
+        elif args.what == "npz":
+            summary = convert.convert_npz(args.file, which=args.which, units=args.units, **common, **rules)
+        elif args.what == "images":
+            summary = convert.convert_images(args.source, camera=args.camera, kind=args.kind, **common, **rules)
         else:
-            rules = dict(add=args.add, overwrite=args.overwrite, fps=args.fps, start=args.start)
-            if args.what == "meshes":
-                summary = convert.convert_meshes(args.folder, which=args.which, units=args.units,
-                                                 triangulate=args.triangulate, **common, **rules)
-            elif args.what == "npz":
-                summary = convert.convert_npz(args.file, which=args.which, units=args.units, **common, **rules)
-            elif args.what == "images":
-                summary = convert.convert_images(args.source, camera=args.camera, kind=args.kind, **common,
-                                                 **rules)
-            else:
-                summary = convert.convert_cameras(args.file, units=args.units, **common, **rules)
-    finally:
-        if old is not None:
-            signal.signal(signal.SIGTERM, old)
+            summary = convert.convert_cameras(args.file, units=args.units, **common, **rules)
     for line in summary.lines:
         log(line)
     return 0

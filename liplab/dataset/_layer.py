@@ -11,15 +11,13 @@ half-written layer under the final name.
 
 from __future__ import annotations
 
-import contextlib
-import os
 import re
 from pathlib import Path
 
 from pxr import Sdf, Tf, Usd, UsdGeom
 
 from liplab.errors import InputError
-from liplab.io_utils import atomic_path
+from liplab.io_utils import atomic_path, folder_lock, path_lock  # noqa: F401 - re-exported
 
 METERS_PER_UNIT = 0.01  # centimetres
 UP_AXIS = "Y"
@@ -42,6 +40,16 @@ def check_file_name(name: str, what: str) -> str:
     return name
 
 
+def check_take_name(name: str) -> str:
+    """A take name (the file is ``<name>.usdc``): a file name without a USD extension."""
+    check_file_name(name, "take name")
+    stem, dot, ext = name.rpartition(".")
+    if dot and ext.lower() in ("usdc", "usda", "usd", "usdz"):
+        raise InputError(f"take name {name!r} must not include the file extension (use {stem!r}: the file is "
+                         f"{stem}.usdc)")
+    return name
+
+
 def open_layer(path: str | Path, what: str = "USD file") -> Sdf.Layer:
     """Read ``path`` into a fresh anonymous layer; InputError if missing or unreadable."""
     path = Path(path)
@@ -52,11 +60,24 @@ def open_layer(path: str | Path, what: str = "USD file") -> Sdf.Layer:
     try:
         layer = Sdf.Layer.OpenAsAnonymous(str(path))
     except Tf.ErrorException as err:
-        first = str(err).strip().splitlines()[-1] if str(err).strip() else "unreadable"
-        raise InputError(f"{what} {path} is corrupt or not a USD layer ({first.strip()[:160]})") from None
+        raise InputError(f"{what} {path} is corrupt or not a USD layer ({usd_error_text(err, path)})") from None
     if layer is None:
         raise InputError(f"{what} {path} is corrupt or not a USD layer")
     return layer
+
+
+def usd_error_text(err: Exception, path: str | Path | None = None) -> str:
+    """The message of a ``Tf.ErrorException`` without USD's C++ location wrapper, on one line.
+
+    Tf formats errors as ``Error in 'func' at line N in file F : 'message'``: the message is what a user
+    can act on (e.g. ``dataset.usda:6:3: Expected } ...``).
+    """
+    text = " ".join(str(err).split())
+    msgs = re.findall(r"in file \S+ : '(.*?)'(?= Error in |$)", text)
+    msg = (msgs[0] if msgs else text).strip()
+    if path is not None:
+        msg = msg.replace(str(path), Path(path).name)
+    return (msg or "unreadable")[:200]
 
 
 def open_stage(layer: Sdf.Layer) -> Usd.Stage:
@@ -92,23 +113,3 @@ def author_stage_metadata(stage: Usd.Stage, default_prim: str, *, fps: float | N
         stage.SetStartTimeCode(float(start))
     if end is not None:
         stage.SetEndTimeCode(float(end))
-
-
-@contextlib.contextmanager
-def folder_lock(folder: str | Path):
-    """Exclusive advisory lock on ``folder`` (flock on the directory itself: no lock file is left behind).
-
-    Serializes read-modify-write updates of a small layer (dataset.usda, subject.usda) between processes,
-    e.g. subjects generated in parallel.
-    """
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - non-POSIX
-        yield
-        return
-    fd = os.open(str(folder), os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)  # releases the lock

@@ -15,22 +15,28 @@ or ``<take>-2``, ``-3``... when that exists); the take switches to them
 atomically on save and the folder it referenced before is removed only
 afterwards, so an interrupted conversion leaves the previous take and its
 frames intact.
+
+Concurrent conversions into one take are serialized by the take's writer lock
+(:func:`writing_take`): each reads the take only once the other has written it,
+so neither update is lost.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from liplab.dataset.take import ASSET_DIRS, Take, mesh_path
+from liplab.dataset.take import ASSET_DIRS, Take, check_areas, mesh_path, pose_problem, take_lock
 from liplab.dataset.usd import Dataset, natural_key
 from liplab.errors import InputError
-from liplab.io_utils import atomic_path
+from liplab.io_utils import atomic_path, check_writable_folder, fresh_dir, path_lock
 from liplab.log import log, progress
 
 DEFAULT_FPS = 30.0
@@ -68,10 +74,10 @@ def target_take(dataset: str | os.PathLike, subject: str, take: str, *, fps: flo
     With ``create=False`` only the rules are checked (nothing is written; the first item is the existing
     take when adding, else None). Otherwise a missing dataset, subject or take is created.
     """
-    from liplab.dataset._layer import check_file_name
+    from liplab.dataset._layer import check_file_name, check_take_name
 
     check_file_name(subject, "subject name")
-    check_file_name(take, "take name")
+    check_take_name(take)
     root = Path(dataset)
     if root.exists() and not (root / "dataset.usda").is_file() and (not root.is_dir() or any(root.iterdir())):
         Dataset.open(root)  # raises: not a liplab dataset
@@ -97,6 +103,38 @@ def target_take(dataset: str | os.PathLike, subject: str, take: str, *, fps: flo
     return new, previous
 
 
+@contextlib.contextmanager
+def writing_take(dataset, subject: str, take: str):
+    """Hold the take's writer lock (:func:`liplab.dataset.take.take_lock`) for a whole conversion: from
+    reading the take (the rules, the frame counts) to renaming the new file into place. A second
+    conversion into the same take waits and then adds to the first one's result; none is lost.
+
+    A take that does not exist yet is not locked here (its creation is, in ``Take.save``): two
+    conversions creating one take at once end with the second refused, nothing lost.
+    """
+    from liplab.dataset._layer import check_file_name, check_take_name
+
+    check_file_name(subject, "subject name")
+    check_take_name(take)
+    path = Path(dataset) / subject / f"{take}.usdc"
+    if not path.is_file():
+        yield
+        return
+    with path_lock(path, on_wait=lambda: log(f"waiting for another liplab process writing {path}")):
+        yield
+
+
+def check_dataset_writable(dataset, subject: str, *extra: Path) -> None:
+    """Before reading a large input: the folders this conversion will write to can be written (the
+    nearest existing one of the subject folder, and of each of ``extra``)."""
+    for target in (Path(dataset) / subject, *extra):
+        folder = target
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+        if folder.is_dir():
+            check_writable_folder(folder, "dataset folder")
+
+
 def existing_take(dataset, subject: str, take: str, **rules) -> Take | None:
     """Check the take rules before reading a (possibly large) input, writing nothing: a refused
     conversion fails fast and leaves no trace. Returns the take that will be added to, if any."""
@@ -113,6 +151,19 @@ def _check_frames(take: Take, frames: int, what: str, replacing: list[str] = ())
 
 
 # ---------------------------------------------------------------------- meshes
+def _one_writer(convert):
+    """Run a conversion under its take's writer lock (:func:`writing_take`)."""
+    import functools
+
+    @functools.wraps(convert)
+    def wrapper(source, *, dataset, subject: str, take: str, **kwargs):
+        with writing_take(dataset, subject, take):
+            return convert(source, dataset=dataset, subject=subject, take=take, **kwargs)
+
+    return wrapper
+
+
+@_one_writer
 def convert_meshes(folder: str | os.PathLike, *, dataset, subject: str, take: str, which: str = "GroundTruth",
                    fps: float | None = None, start: int | None = None, add: bool = False,
                    overwrite: bool = False, units: str = "cm", triangulate: bool = True) -> Summary:
@@ -125,9 +176,14 @@ def convert_meshes(folder: str | os.PathLike, *, dataset, subject: str, take: st
     existing = existing_take(dataset, subject, take, **rules)
     if existing is not None:
         _refuse_existing_mesh(existing, which, overwrite)
+    check_dataset_writable(dataset, subject)
     points, faces, uv, files = read_mesh_sequence(folder, triangulate=triangulate)
     if scale != 1.0:
         points *= np.float32(scale)
+    from liplab.dataset.take import check_faces
+
+    check_faces(faces, points.shape[1], str(folder), manifold=True)
+    check_areas(points[0], faces, f"{folder} (frame 0, {files[0].name})")
     if existing is not None:
         _check_frames(existing, len(points), f"{folder}", replacing=_mesh_attrs(which))
     t, _ = target_take(dataset, subject, take, **rules)
@@ -139,6 +195,7 @@ def convert_meshes(folder: str | os.PathLike, *, dataset, subject: str, take: st
     return s
 
 
+@_one_writer
 def convert_npz(file: str | os.PathLike, *, dataset, subject: str, take: str, which: str = "GroundTruth",
                 fps: float | None = None, start: int | None = None, add: bool = False,
                 overwrite: bool = False, units: str = "cm") -> Summary:
@@ -150,6 +207,7 @@ def convert_npz(file: str | os.PathLike, *, dataset, subject: str, take: str, wh
     existing = existing_take(dataset, subject, take, **rules)
     if existing is not None:
         _refuse_existing_mesh(existing, which, overwrite)
+    check_dataset_writable(dataset, subject)
     arrays = load_npz(file, required=("points", "faces"))
     points = np.asarray(arrays["points"])
     if points.ndim != 3 or points.shape[-1] != 3:
@@ -162,34 +220,54 @@ def convert_npz(file: str | os.PathLike, *, dataset, subject: str, take: str, wh
         raise InputError(f"{file}: frame {bad} has NaN or Inf coordinates")
     from liplab.dataset.take import check_faces
 
-    check_faces(arrays["faces"], points.shape[1], str(file))
+    faces = check_faces(arrays["faces"], points.shape[1], str(file), manifold=True)
+    check_areas(points[0], faces, f"{file} (frame 0)")
+    extra = _frame_arrays(file, arrays, len(points))
     if existing is not None:
         _check_frames(existing, len(points), f"{file}", replacing=_mesh_attrs(which))
     t, _ = target_take(dataset, subject, take, **rules)
-    t.write_mesh(which, points, arrays["faces"], uv=arrays.get("uv"), overwrite=True)
+    t.write_mesh(which, points, faces, uv=arrays.get("uv"), overwrite=True)
     s = Summary(t.path)
-    s.add(f"wrote {which}: {points.shape[0]} frames x {points.shape[1]} vertices, {len(arrays['faces'])} "
+    s.add(f"wrote {which}: {points.shape[0]} frames x {points.shape[1]} vertices, {len(faces)} "
           f"triangles from {file} into {t.path}")
-    for key in ("pose", "weights"):
-        if key in arrays:
-            prim = str(mesh_path(which))[len("/Take/"):]
-            t.write_frame_data(prim, key, np.asarray(arrays[key]))
-            s.add(f"wrote {which} {key} {tuple(np.shape(arrays[key]))}")
+    for key, values in extra.items():
+        prim = str(mesh_path(which))[len("/Take/"):]
+        t.write_frame_data(prim, key, values)
+        s.add(f"wrote {which} {key} {tuple(values.shape)}")
     t.save()
     return s
 
 
+def _frame_arrays(file, arrays: dict, F: int) -> dict[str, np.ndarray]:
+    """The optional per-frame ``pose`` (F, 4, 4) similarity transforms and ``weights`` (F, K) of an NPZ,
+    checked: a malformed pose would pass every later stage until the correction inverts it."""
+    out = {}
+    if "pose" in arrays:
+        problem = pose_problem(arrays["pose"])
+        if problem:
+            raise InputError(f"{file}: 'pose' {problem}")
+        pose = np.asarray(arrays["pose"], dtype=np.float64)  # float64 (F, 4, 4): stored as USD matrices
+        if len(pose) != F:
+            raise InputError(f"{file}: 'pose' has {len(pose)} frames but 'points' has {F}")
+        out["pose"] = pose
+    if "weights" in arrays:
+        w = np.asarray(arrays["weights"])
+        if w.ndim != 2 or not np.issubdtype(w.dtype, np.number) or np.issubdtype(w.dtype, np.complexfloating):
+            raise InputError(f"{file}: 'weights' must be a numeric (frames, K) array, got {w.dtype} {w.shape}")
+        if len(w) != F:
+            raise InputError(f"{file}: 'weights' has {len(w)} frames but 'points' has {F}")
+        if not np.isfinite(w).all():
+            raise InputError(f"{file}: 'weights' frame {int(np.flatnonzero(~np.isfinite(w).all(axis=1))[0])} "
+                             f"has NaN or Inf values")
+        out["weights"] = w.astype(np.float32)
+    return out
+
+
 def load_npz(file: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    from liplab.modelio import read_npz
+
     file = Path(file)
-    if not file.is_file():
-        raise InputError(f"NPZ file not found: {file}")
-    try:
-        with np.load(file, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (ValueError, OSError, EOFError) as err:
-        raise InputError(f"{file} is not a readable NPZ file ({' '.join(str(err).split())[:120]})") from None
-    except Exception as err:  # noqa: BLE001 - zipfile.BadZipFile and friends
-        raise InputError(f"{file} is corrupt ({type(err).__name__}: {' '.join(str(err).split())[:120]})") from None
+    arrays = read_npz(file, "NPZ file")
     missing = [k for k in required if k not in arrays]
     if missing:
         raise InputError(f"{file}: missing array(s) {', '.join(missing)} (has: {', '.join(arrays) or 'none'})")
@@ -223,23 +301,17 @@ def list_images(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
-def _fresh_dir(base: Path) -> Path:
-    """``base`` if it does not exist, else the first free ``base-2``, ``base-3``..."""
-    if not base.exists():
-        return base
-    k = 2
-    while base.with_name(f"{base.name}-{k}").exists():
-        k += 1
-    return base.with_name(f"{base.name}-{k}")
-
-
+@_one_writer
 def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: str, take: str,
                    kind: str = "frame", fps: float | None = None, start: int | None = None, add: bool = False,
                    overwrite: bool = False) -> Summary:
     """A folder of images or a video file -> per-frame ``kind`` assets of ``camera`` in a take.
 
     Frames are stored as PNG in a fresh folder ``<subject>/frames/<camera>/<take>[-N]``; PNG inputs are
-    copied byte for byte once decoded and checked.
+    copied byte for byte once decoded and checked. They are imported into a hidden staging folder
+    ``.<take>.import-XXXX`` beside it (locked while this runs), which becomes the fresh folder right
+    before the take switches to it: a kill leaves the take and its old frames as they were, and only
+    hidden debris that the next import of the take (or ``liplab validate --fix``) removes.
     """
     from liplab.dataset._layer import check_identifier
 
@@ -261,28 +333,39 @@ def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: 
     files = list_images(source) if source.is_dir() else None
     if existing is not None and files is not None:
         _check_frames(existing, len(files), f"{source} ({len(files)} images)", replacing=replacing)
+    check_dataset_writable(dataset, subject, Path(dataset) / subject / ASSET_DIRS[kind] / camera)
     t, previous = target_take(dataset, subject, take, **rules)
     old_dirs = _asset_dirs(previous) if previous is not None else set()
-    out_dir = _fresh_dir(t.default_asset_dir(camera, kind))
-    created = False
+    final_base = t.default_asset_dir(camera, kind)
+    cam_dir = final_base.parent
+    cam_dir.mkdir(parents=True, exist_ok=True)
+    _remove_stale_imports(cam_dir, take)
+    staging = Path(tempfile.mkdtemp(prefix=f".{take}.import-", dir=cam_dir))
+    out_dir = None
     try:
-        out_dir.mkdir(parents=True)
-        created = True
-        if files is not None:
-            paths, size = _import_image_folder(files, out_dir)
-        else:
-            paths, size = _import_video(source, out_dir)
-            _check_frames(t, len(paths), f"{source} ({len(paths)} video frames)", replacing=replacing)
-        if t.has_calibration(camera):
-            cam = t.read_camera(camera)
-            if (cam.width, cam.height) != size:
-                raise InputError(f"{source}: images are {size[0]}x{size[1]} but camera {camera} is calibrated "
-                                 f"for {cam.width}x{cam.height}")
-        t.write_assets(camera, kind, paths)
-        t.save()
+        with path_lock(staging):  # alive: validate --fix leaves it alone
+            if files is not None:
+                paths, size = _import_image_folder(files, staging)
+            else:
+                paths, size = _import_video(source, staging)
+                _check_frames(t, len(paths), f"{source} ({len(paths)} video frames)", replacing=replacing)
+            if t.has_calibration(camera):
+                cam = t.read_camera(camera)
+                if (cam.width, cam.height) != size:
+                    raise InputError(f"{source}: images are {size[0]}x{size[1]} but camera {camera} is calibrated "
+                                     f"for {cam.width}x{cam.height}")
+            # the switch happens under the subject folder's lock: a cleanup of orphaned folders (which
+            # holds it) never sees the new folder before the take referencing it
+            with take_lock(t.path), path_lock(t.path.parent):
+                out_dir = fresh_dir(final_base)
+                paths = [out_dir / p.name for p in paths]
+                t.write_assets(camera, kind, paths)
+                os.replace(staging, out_dir)
+                t.save()
     except BaseException:
-        if created:
-            shutil.rmtree(out_dir, ignore_errors=True)  # ours, and never referenced by any take
+        shutil.rmtree(staging, ignore_errors=True)
+        if out_dir is not None and out_dir.is_dir() and not staging.exists():
+            shutil.rmtree(out_dir, ignore_errors=True)  # ours, and the take was not switched to it
         raise
     removed = _remove_unreferenced(old_dirs, t)
     s = Summary(t.path)
@@ -291,6 +374,13 @@ def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: 
     if removed:
         s.add(f"removed {len(removed)} folder(s) of frames the take no longer references")
     return s
+
+
+def _remove_stale_imports(cam_dir: Path, take: str) -> None:
+    """Staging folders of earlier imports of ``take`` that were killed (their writer no longer holds them)."""
+    from liplab.dataset import debris
+
+    debris.remove([debris.Debris(p, "", "staging") for p in debris.staging_folders(cam_dir, take, debris.IMPORT)])
 
 
 def _import_image_folder(files: list[Path], out_dir: Path) -> tuple[list[Path], tuple[int, int]]:
@@ -361,23 +451,20 @@ def _import_video(source: Path, out_dir: Path) -> tuple[list[Path], tuple[int, i
 
 
 def _asset_dirs(take: Take) -> set[Path]:
-    """Folders holding the assets a take references."""
-    dirs = set()
-    for cam in take.cameras():
-        for kind in take.asset_kinds(cam):
-            try:
-                dirs.update(p.parent for p in take.assets(cam, kind))
-            except InputError:
-                pass
-    return dirs
+    from liplab.dataset.debris import asset_dirs
+
+    return asset_dirs(take)
 
 
 def _remove_unreferenced(old_dirs: set[Path], take: Take) -> list[Path]:
-    """Remove folders of frames that ``take`` referenced before this conversion and no longer does.
+    """Remove folders of frames that ``take`` referenced before this conversion and no longer does, and
+    orphaned folders of earlier, killed conversions of the take.
 
     Only liplab's own per-take folders qualify (``<subject>/<frames|frames_inpainted|contours>/<cam>/<take>``
-    or ``<take>-N``), and only when no other take of the subject references them.
+    or ``<take>-N``), and only when no take of the subject references them.
     """
+    from liplab.dataset import debris
+
     subject_dir = take.path.parent.resolve()
     candidates = []
     for d in old_dirs:
@@ -387,28 +474,45 @@ def _remove_unreferenced(old_dirs: set[Path], take: Take) -> list[Path]:
         except ValueError:
             continue
         parts = rel.parts
-        if (len(parts) == 3 and parts[0] in ASSET_DIRS.values()
-                and (parts[2] == take.name or parts[2].startswith(take.name + "-")) and d.is_dir()):
+        if (len(parts) == 3 and parts[0] in ASSET_DIRS.values() and take.name in debris.owner_names(parts[2])
+                and d.is_dir()):
             candidates.append(d)
-    if not candidates:
-        return []
-    keep = {p.resolve() for p in _asset_dirs(take)}
-    for other in sorted(subject_dir.glob("*.usdc")):
-        if other.name.startswith(".") or other.resolve() == take.path.resolve():
-            continue
-        try:
-            keep |= {p.resolve() for p in _asset_dirs(Take.open(other))}
-        except InputError:
+    # the subject folder's lock: a conversion creating take <take>-N switches to its folder under it
+    with path_lock(subject_dir):
+        candidates += [d.resolve() for d in debris.orphan_dirs(subject_dir, take=take.name)]
+        if not candidates:
+            return []
+        keep = debris.referenced_dirs(subject_dir)
+        if keep is None:
             return []  # cannot tell what an unreadable take references: delete nothing
-    removed = []
-    for d in candidates:
-        if d not in keep:
-            shutil.rmtree(d, ignore_errors=True)
-            removed.append(d)
+        removed = []
+        for d in dict.fromkeys(candidates):
+            if d not in keep and d.is_dir():
+                shutil.rmtree(d, ignore_errors=True)
+                removed.append(d)
     return removed
 
 
 # ---------------------------------------------------------------------- cameras
+def _numbers(value, what: str) -> np.ndarray:
+    """``value`` (a number or nested lists of numbers) as float64; InputError naming ``what`` otherwise."""
+    def bad(v) -> bool:
+        return isinstance(v, (str, bytes, bool, dict)) or v is None
+
+    flat = value if isinstance(value, (list, tuple)) else [value]
+    stack = list(flat)
+    while stack:
+        v = stack.pop()
+        if isinstance(v, (list, tuple)):
+            stack.extend(v)
+        elif bad(v):
+            raise InputError(f"{what} must be numeric, got {v!r}"[:200])
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be a number or a (nested) list of numbers of one shape") from None
+
+
 def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
     """Cameras from a JSON or YAML file (OpenCV K, dist, R or rvec, t, width, height per camera).
 
@@ -455,10 +559,7 @@ def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
         def get(key, shape=None, _e=e, _where=where):
             if key not in _e:
                 raise InputError(f"{_where}: missing key {key!r}")
-            try:
-                arr = np.asarray(_e[key], dtype=np.float64)
-            except (TypeError, ValueError):
-                raise InputError(f"{_where}: {key!r} must be numeric") from None
+            arr = _numbers(_e[key], f"{_where}: {key!r}")
             if shape is not None:
                 if arr.size != int(np.prod(shape)):
                     raise InputError(f"{_where}: {key!r} must have {int(np.prod(shape))} values, got {arr.size}")
@@ -468,7 +569,8 @@ def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
         if "K" in e:
             K = get("K", (3, 3))
         elif all(k in e for k in ("fx", "fy", "cx", "cy")):
-            K = np.array([[float(e["fx"]), 0, float(e["cx"])], [0, float(e["fy"]), float(e["cy"])], [0, 0, 1]])
+            fx, fy, cx, cy = (get(k, (1,))[0] for k in ("fx", "fy", "cx", "cy"))
+            K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
         else:
             raise InputError(f"{where}: missing key 'K' (or fx, fy, cx, cy)")
         if "R" in e:
@@ -476,7 +578,10 @@ def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
         elif "rvec" in e:
             import cv2
 
-            R = cv2.Rodrigues(get("rvec", (3,)))[0]
+            rvec = get("rvec", (3,))
+            if not np.isfinite(rvec).all():
+                raise InputError(f"{where}: 'rvec' has NaN or Inf values")
+            R = cv2.Rodrigues(rvec)[0]
         else:
             raise InputError(f"{where}: missing key 'R' (or 'rvec')")
         t = get("t", (3,)) * scale
@@ -484,8 +589,9 @@ def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
             width, height = get("image_size", (2,))
         else:
             width, height = get("width", (1,))[0], get("height", (1,))[0]
-        if width != int(width) or height != int(height):
-            raise InputError(f"{where}: width and height must be integers")
+        for key, v in (("width", width), ("height", height)):
+            if not np.isfinite(v) or v != int(v) or not 0 < v <= 1_000_000:
+                raise InputError(f"{where}: {key} must be a positive whole number of pixels, got {v:g}")
         dist = get("dist") if "dist" in e else np.zeros(5)
         try:
             cams.append(PinholeCamera(K=K, R=R, t=t, width=int(width), height=int(height), dist=dist.reshape(-1),
@@ -498,6 +604,7 @@ def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
     return cams
 
 
+@_one_writer
 def convert_cameras(file: str | os.PathLike, *, dataset, subject: str, take: str, fps: float | None = None,
                     start: int | None = None, add: bool = False, overwrite: bool = False,
                     units: str = "cm") -> Summary:

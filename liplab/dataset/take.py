@@ -21,6 +21,7 @@ is complete.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -31,9 +32,9 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from liplab.dataset import _vt
 from liplab.dataset._layer import (author_stage_metadata, check_identifier, export_layer, open_layer,
-                                   open_stage)
+                                   open_stage, path_lock)
 from liplab.errors import InputError
-from liplab.io_utils import is_inside
+from liplab.io_utils import file_identity, is_inside
 
 MESH_PATHS = {
     "GroundTruth": "/Take/Capture/GroundTruth",
@@ -68,6 +69,24 @@ def resolve_asset(path_str: str, relative_to: Path, root: Path) -> Path:
     return full
 
 
+@contextlib.contextmanager
+def take_lock(path: str | os.PathLike):
+    """Exclusive writer lock of one take file (the same flock mechanism as the dataset and subject layers).
+
+    Held around every :meth:`Take.save` (check, write, rename); a command that reads, modifies and writes
+    a take (``liplab convert ... --add``) holds it from the read to the rename, so concurrent writers of
+    one take run one after the other and both land. The lock is taken on the take file itself, or, while
+    the take does not exist yet, on its folder (creations of one take are serialized too).
+    """
+    path = Path(path)
+    with path_lock(path) as held:
+        if held:
+            yield
+            return
+    with path_lock(path.parent):
+        yield
+
+
 def _prim_path(prim: str) -> Sdf.Path:
     """``"Tracker/Coarse"`` -> ``/Take/Tracker/Coarse`` (``""`` is /Take itself)."""
     prim = (prim or "").strip("/")
@@ -91,8 +110,11 @@ class Take:
     :meth:`Subject.take` or :meth:`Take.open`."""
 
     def __init__(self, path: Path, layer: Sdf.Layer, *, subject=None, root: Path | None = None,
-                 new: bool = False, overwrite: bool = False):
+                 new: bool = False, overwrite: bool = False, disk: tuple | None = None):
         self.path = Path(path).absolute()
+        # identity of the file this take was read from (None: new, or replacing a file not read): a save
+        # refuses to overwrite a file another process rewrote meanwhile (no lost update)
+        self._disk = disk
         self.subject = subject
         self.root = Path(root).resolve() if root is not None else self.path.parent.resolve()
         self._layer = layer
@@ -123,7 +145,8 @@ class Take:
         root_prim.CreateAttribute("liplab:format", Sdf.ValueTypeNames.String).Set(TAKE_FORMAT)
         root_prim.CreateAttribute("liplab:version", Sdf.ValueTypeNames.Int).Set(TAKE_VERSION)
         author_stage_metadata(stage, "Take", fps=fps, start=int(start), end=int(start))
-        return cls(path, layer, subject=subject, root=root, new=True, overwrite=overwrite)
+        return cls(path, layer, subject=subject, root=root, new=True, overwrite=overwrite,
+                   disk=file_identity(path))
 
     @classmethod
     def open(cls, path: str | os.PathLike, *, subject=None, root: Path | None = None) -> "Take":
@@ -133,24 +156,32 @@ class Take:
         (asset paths must stay inside it); a take outside any dataset is confined to its own folder.
         """
         path = Path(path)
+        disk = file_identity(path)  # before reading: a rewrite during the read counts as a change
         layer = open_layer(path, "take file")
         prim = layer.GetPrimAtPath("/Take")
         if prim is None:
             raise InputError(f"{path} is not a liplab take (no /Take prim)")
         if subject is None and root is None:
             subject, root = _find_context(path)
-        return cls(path, layer, subject=subject, root=root)
+        return cls(path, layer, subject=subject, root=root, disk=disk)
 
     def save(self) -> Path:
         """Write the take atomically (temporary file in the same folder, then rename)."""
         if not self.path.parent.is_dir():
             raise InputError(f"folder of take {self.name} does not exist: {self.path.parent}")
-        if self._new and not self._overwrite and self.path.exists():
-            raise InputError(f"take {self.path} already exists (use --overwrite to replace it)")
-        n = self.num_frames
-        author_stage_metadata(self._stage, "Take", fps=self.fps, start=self.start,
-                              end=self.start + max(n, 1) - 1)
-        export_layer(self._layer, self.path, overwrite=True)
+        with take_lock(self.path):
+            now = file_identity(self.path)
+            if self._new and not self._overwrite and now is not None:
+                raise InputError(f"take {self.path} already exists (use --overwrite to replace it)")
+            if now != self._disk:
+                what = "created" if self._disk is None else "rewritten"
+                raise InputError(f"take {self.path} was {what} by another process while this command ran; "
+                                 f"nothing was written (run the command again)")
+            n = self.num_frames
+            author_stage_metadata(self._stage, "Take", fps=self.fps, start=self.start,
+                                  end=self.start + max(n, 1) - 1)
+            export_layer(self._layer, self.path, overwrite=True)
+            self._disk = file_identity(self.path)
         self._new = False
         return self.path
 
@@ -532,8 +563,9 @@ def frame_extents(pts: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.stack([lo, hi], axis=1), dtype=np.float32)
 
 
-def check_faces(faces, V: int, what: str) -> np.ndarray:
-    """(T, 3) int32 faces, checked against ``V`` vertices."""
+def check_faces(faces, V: int, what: str, *, manifold: bool = False) -> np.ndarray:
+    """(T, 3) int32 faces, checked against ``V`` vertices (and with ``manifold``, that they are proper,
+    distinct triangles with no edge shared by more than two: imported capture data must be)."""
     faces = np.asarray(faces)
     if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
         raise InputError(f"{what}: faces must have shape (T, 3) (triangles), got {faces.shape}")
@@ -542,7 +574,85 @@ def check_faces(faces, V: int, what: str) -> np.ndarray:
             raise InputError(f"{what}: faces must be integer vertex indices")
     if faces.min() < 0 or faces.max() >= V:
         raise InputError(f"{what}: face indices must be in 0..{V - 1}, got {faces.min()}..{faces.max()}")
-    return np.ascontiguousarray(faces, dtype=np.int32)
+    faces = np.ascontiguousarray(faces, dtype=np.int32)
+    if manifold:
+        problem = topology_problem(faces)
+        if problem:
+            raise InputError(f"{what}: {problem}")
+    return faces
+
+
+def topology_problem(faces: np.ndarray) -> str | None:
+    """Why (T, 3) triangles are not a usable mesh, or None: a triangle repeating a vertex, the same
+    triangle twice, or an edge shared by more than two triangles (non-manifold). The gradient-domain
+    correction and Poisson reconstruction need a manifold mesh of proper triangles."""
+    faces = np.asarray(faces, dtype=np.int64)
+    rep = np.flatnonzero((faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2]))
+    if rep.size:
+        t = int(rep[0])
+        return (f"{rep.size} degenerate triangle(s) repeat a vertex (first: triangle {t}, "
+                f"vertices {faces[t].tolist()})")
+    key = np.sort(faces, axis=1)
+    _, first, count = np.unique(key, axis=0, return_index=True, return_counts=True)
+    if (count > 1).any():
+        t = int(first[count > 1][0])
+        return f"{int((count > 1).sum())} triangle(s) appear more than once (first: vertices {faces[t].tolist()})"
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, count = np.unique(edges, axis=0, return_counts=True)
+    if (count > 2).any():
+        e = uniq[count > 2][0]
+        return (f"{int((count > 2).sum())} non-manifold edge(s) shared by more than two triangles "
+                f"(first: vertices {int(e[0])}-{int(e[1])}, {int(count[count > 2][0])} triangles)")
+    return None
+
+
+def zero_area_triangles(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Indices of the triangles of (V, 3) ``points`` with (numerically) zero area: coincident or
+    collinear corners, relative to the mesh's size."""
+    p = np.asarray(points, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    a, b, c = p[f[:, 0]], p[f[:, 1]], p[f[:, 2]]
+    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    diag = float(np.linalg.norm(p.max(0) - p.min(0))) if len(p) else 0.0
+    return np.flatnonzero(area2 <= 1e-12 * max(diag, 1e-30) ** 2)
+
+
+def check_areas(points: np.ndarray, faces: np.ndarray, what: str) -> None:
+    """InputError when a triangle of the (V, 3) frame ``points`` has zero area."""
+    bad = zero_area_triangles(points, faces)
+    if bad.size:
+        t = int(bad[0])
+        raise InputError(f"{what}: {bad.size} degenerate triangle(s) with zero area (first: triangle {t}, "
+                         f"vertices {np.asarray(faces)[t].tolist()})")
+
+
+def pose_problem(poses) -> str | None:
+    """Why ``poses`` are not (F, 4, 4) similarity transforms (uniform scale x rotation, translation,
+    last row 0 0 0 1), or None. The correction inverts them per frame."""
+    m = np.asarray(poses)
+    if m.ndim != 3 or m.shape[1:] != (4, 4):
+        return f"must have shape (frames, 4, 4), got {m.shape}"
+    if not np.issubdtype(m.dtype, np.number) or np.issubdtype(m.dtype, np.complexfloating):
+        return "must be numeric"
+    m = m.astype(np.float64)
+    finite = np.isfinite(m).all(axis=(1, 2))
+    if not finite.all():
+        return f"frame {int(np.flatnonzero(~finite)[0])} has NaN or Inf values"
+    bottom = np.abs(m[:, 3, :] - [0, 0, 0, 1]).max(axis=1) > 1e-6
+    if bottom.any():
+        return f"frame {int(np.flatnonzero(bottom)[0])}: the last row must be 0 0 0 1"
+    A = m[:, :3, :3]
+    det = np.linalg.det(A)
+    bad = ~(det > 1e-12)
+    if bad.any():
+        f = int(np.flatnonzero(bad)[0])
+        return f"frame {f} is singular or mirrored (determinant {det[f]:.3g}); expected scale x rotation"
+    R = A / np.cbrt(det)[:, None, None]
+    err = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
+    if (err > 1e-3).any():
+        f = int(np.flatnonzero(err > 1e-3)[0])
+        return f"frame {f} is not a similarity transform (uniform scale x rotation; |RR^T - I| = {err[f]:.2g})"
+    return None
 
 
 def _write_uv(mesh: UsdGeom.Mesh, uv, V: int, T: int, what: str) -> None:

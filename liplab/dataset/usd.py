@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, Vt
 
-from liplab.dataset._layer import (author_stage_metadata, check_file_name, check_identifier, export_layer,
-                                   folder_lock, open_layer, open_stage)
+from liplab.dataset._layer import (author_stage_metadata, check_file_name, check_identifier, check_take_name,
+                                   export_layer, folder_lock, open_layer, open_stage)
 from liplab.dataset.meshio import natural_key
 from liplab.dataset.take import Take, _write_uv, check_faces, read_static, resolve_asset, write_static
 from liplab.errors import InputError
@@ -35,6 +35,51 @@ FORMAT_VERSION = 1
 _REFERENCE_KEYS = {"landmarks": "liplab:landmarks", "mouth_mask": "liplab:mouthMask"}
 
 
+
+
+def dataset_file(path: str | os.PathLike) -> str | None:
+    """What ``path`` is to a liplab dataset when writing another file there would destroy it: "the
+    dataset layer of D", "the subject layer of S", "a take of D" or "a liplab take file"; None otherwise.
+
+    Symlinks are followed. An existing USD file is also recognized by its content (the liplab:format of
+    its /Dataset, /Subject or /Take), wherever it lies.
+    """
+    p = Path(path).resolve()
+    folder = p.parent
+    if p.name == "dataset.usda" and (p.exists() or any((folder / n / "subject.usda").is_file()
+                                                       for n in _child_names(folder))):
+        return f"the dataset layer of {folder}"
+    if p.name == "subject.usda" and (p.exists() or (folder.parent / "dataset.usda").is_file()):
+        return f"the subject layer of {folder}"
+    if p.suffix == ".usdc" and (folder / "subject.usda").is_file():
+        return f"a take of the subject folder {folder}"
+    if p.is_file() and p.suffix in (".usd", ".usda", ".usdc"):
+        fmt = _layer_format(p)
+        if fmt in (DATASET_FORMAT, SUBJECT_FORMAT):
+            return f"a liplab {fmt[len('liplab-'):]} layer"
+        if fmt == "liplab-take":
+            return "a liplab take file"
+    return None
+
+
+def _child_names(folder: Path) -> list[str]:
+    try:
+        return [c.name for c in folder.iterdir() if c.is_dir()]
+    except OSError:
+        return []
+
+
+def _layer_format(path: Path) -> str | None:
+    """liplab:format of the root prim of a USD file (None when unreadable or absent)."""
+    try:
+        layer = open_layer(path)
+    except InputError:
+        return None
+    for prim in ("/Dataset", "/Subject", "/Take"):
+        attr = layer.GetAttributeAtPath(f"{prim}.liplab:format")
+        if attr is not None and isinstance(attr.default, str):
+            return attr.default
+    return None
 
 
 class _CachedLayer:
@@ -122,8 +167,10 @@ class Dataset:
         root = Path(root)
         if root.name == "dataset.usda" and root.is_file():
             root = root.parent
-        if not root.is_dir():
+        if not root.exists():
             raise InputError(f"dataset not found: {root}")
+        if not root.is_dir():
+            raise InputError(f"{root} is not a dataset folder")
         path = root / "dataset.usda"
         if not path.is_file():
             raise InputError(f"{root} is not a liplab dataset (no dataset.usda)")
@@ -242,7 +289,7 @@ class Subject:
         return sorted(names, key=natural_key)
 
     def take_path(self, name: str) -> Path:
-        check_file_name(name, "take name")
+        check_take_name(name)
         return self.dir / f"{name}.usdc"
 
     def take(self, name: str) -> Take:
