@@ -61,19 +61,23 @@ carries the 0.01 scale (1 cm = 0.01 m) and the Y-up to Z-up rotation, the UVs be
 cameras get the 35 mm-equivalent focal length on a 36 mm sensor. Blender's importer ignores
 ``framesPerSecond`` (time code = frame number): set the scene's frame rate to the take's fps.
 
-Writing is atomic: sidecar folders are built in a hidden staging folder beside the output and renamed
-into place, and the USD file is written to a temporary file beside it (``liplab.io_utils.atomic_path``)
-and renamed last, after ``pxr.UsdValidation`` has passed on it. A failed export (bad input, an error,
-Ctrl-C) leaves neither a partial file nor sidecars behind, and a file being replaced stays intact.
+Writing is atomic, the USD file and its sidecar folders as one unit (:class:`liplab.io_utils.UnitWriter`):
+sidecars are built in a hidden staging folder ``.<stem>.export-XXXX`` beside the output and renamed
+into place under names the file being replaced does not reference (``<stem>_plate``, or
+``<stem>_plate-2`` while an old ``<stem>_plate`` is still in use; the same for clips), the USD file is
+written to a temporary file beside it and renamed last, after ``pxr.UsdValidation`` has passed on it;
+the old sidecars are deleted after that rename. So at every moment, even after a kill, the USD file in
+place references a complete set of sidecars, the old or the new. A failed export (bad input, an error,
+Ctrl-C) leaves neither a partial file nor sidecars behind; what a killed one leaves is removed by the
+next export to the same file or by ``liplab validate --fix``. Exports never write over a dataset's own
+layers (dataset.usda, subject.usda, takes).
 """
 
 from __future__ import annotations
 
 import collections
-import contextlib
 import os
 import shutil
-import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -83,6 +87,7 @@ from pathlib import Path
 import numpy as np
 
 from liplab.errors import InputError, LiplabError
+from liplab.io_utils import UnitWriter
 from liplab.log import progress
 
 WHAT_CHOICES = ("base", "corrected", "truth")
@@ -407,40 +412,6 @@ def _check_out(out: Path, overwrite: bool) -> None:
         raise InputError(f"{out} already exists (use --overwrite to replace it)")
 
 
-class _Staging:
-    """Hidden staging folder beside the output; installs sidecar folders by rename, rolls back on failure."""
-
-    def __init__(self, folder: Path, stem: str):
-        self.dir = Path(tempfile.mkdtemp(prefix=f".{stem}.export-", dir=folder))
-        self.folder = folder
-        self._installed: list[tuple[Path, Path | None]] = []  # (final, moved-aside old copy)
-
-    def install(self, name: str, overwrite: bool) -> Path:
-        """Move staged folder ``name`` to ``<output folder>/<name>`` (replacing an old one if allowed)."""
-        src, final = self.dir / name, self.folder / name
-        old = None
-        if final.exists() or final.is_symlink():
-            if not overwrite:
-                raise InputError(f"{final} already exists (use --overwrite to replace it)")
-            old = self.dir / f".old-{name}"
-            os.replace(final, old)
-        os.replace(src, final)
-        self._installed.append((final, old))
-        return final
-
-    def rollback(self) -> None:
-        for final, old in reversed(self._installed):
-            with contextlib.suppress(OSError):
-                shutil.rmtree(final) if final.is_dir() and not final.is_symlink() else final.unlink()
-            if old is not None:
-                with contextlib.suppress(OSError):
-                    os.replace(old, final)
-        self._installed.clear()
-
-    def cleanup(self) -> None:
-        shutil.rmtree(self.dir, ignore_errors=True)
-
-
 def _os_error(err: OSError, out: Path) -> InputError:
     reason = err.strerror or type(err).__name__
     where = err.filename or out
@@ -481,25 +452,30 @@ def export_take(take, out, *, what=None, model: str | None = None, error_map: bo
     label = _take_label(take)
     if out.resolve() == Path(take.path).resolve():
         raise InputError(f"refusing to export take {label} onto its own file {out}")
-    if out.suffix == ".usdc" and (out.parent / "subject.usda").is_file():
+    if out.suffix == ".usdc" and (out.resolve().parent / "subject.usda").is_file():
         raise InputError(f"refusing to write {out.name} into the subject folder {out.parent}: a .usdc there is "
                          f"listed as a take of the dataset; export elsewhere")
+    from liplab.dataset.usd import dataset_file
+
+    owner = dataset_file(out)
+    if owner:
+        raise InputError(f"refusing to export onto {out}: it is {owner}; export elsewhere")
     F = take.num_frames
     if F == 0:
         raise InputError(f"take {label} has no frames")
     meshes = select_meshes(take, what, model)
     stem = out.stem
     is_usdz = out.suffix == ".usdz"
-    sidecars = []
+    kinds = []
     if clips:
-        sidecars.append(f"{stem}_clips")
+        kinds.append("clips")
     plate_cam = _plate_camera(take, plate) if plate not in (None, False) else None
     if plate_cam is not None:
-        sidecars.append(f"{stem}_plate")
+        kinds.append("plate")
     if not is_usdz and not overwrite:
-        for name in sidecars:
-            if (out.parent / name).exists():
-                raise InputError(f"{out.parent / name} already exists (use --overwrite to replace it)")
+        for kind in kinds:
+            if (out.parent / f"{stem}_{kind}").exists():
+                raise InputError(f"{out.parent / f'{stem}_{kind}'} already exists (use --overwrite to replace it)")
 
     # -------- data (everything is read and checked before anything is written)
     series = {w: _read_series(take, w, F, label) for w in meshes}
@@ -520,23 +496,18 @@ def export_take(take, out, *, what=None, model: str | None = None, error_map: bo
     result = ExportResult(path=out, label=label, meshes=meshes, prims=[f"{GEOMETRY}/{export_prim_name(w)}" for w in meshes],
                           frames=F, fps=take.fps, start=take.start, cameras=cams, plate=plate_cam,
                           error_metric=metric, error_range_cm=(0.0, vmax) if vmax is not None else None)
-    staging = None
     try:
-        try:
-            staging = _Staging(out.parent, stem)
-            layer = _build_stage(take, series, errors, vmax, metric, cam_objs, normals, clips, staging, stem,
+        with UnitWriter(out, "export", overwrite=overwrite) as unit:
+            if is_usdz:  # packaged: the sidecars keep their plain names inside the archive
+                sidecars = {k: (unit.dir / "new" / f"{stem}_{k}", f"{stem}_{k}") for k in kinds}
+            else:  # beside the file: names the file being replaced does not use
+                sidecars = {k: unit.sidecar(f"{stem}_{k}") for k in kinds}
+            layer = _build_stage(take, series, errors, vmax, metric, cam_objs, normals, clips, sidecars, stem,
                                  plate_cam, plate_files, result, workers)
-            files = _write(layer, out, staging, sidecars, is_usdz, overwrite, validate, result)
+            files = _write(layer, out, unit, sidecars, is_usdz, validate, result)
             del layer
-        except OSError as err:
-            raise _os_error(err, out) from None
-    except BaseException:
-        if staging is not None:
-            staging.rollback()
-        raise
-    finally:
-        if staging is not None:
-            staging.cleanup()
+    except OSError as err:
+        raise _os_error(err, out) from None
     result.files = files
     result.seconds = time.perf_counter() - t_start
     return result
@@ -650,8 +621,10 @@ def _correspondence(take, truth_faces, required: bool, label):
     return tri, bary
 
 
-def _build_stage(take, series, errors, vmax, metric, cam_objs, normals, clips, staging, stem, plate_cam,
+def _build_stage(take, series, errors, vmax, metric, cam_objs, normals, clips, sidecars, stem, plate_cam,
                  plate_files, result, workers):
+    """The export's root layer; the clip layers and plate frames go to the staged sidecar folders
+    ``sidecars[kind] = (folder to fill, final name)``, referenced by their final names."""
     from pxr import Kind, Sdf, Usd, UsdGeom, Vt
 
     from liplab.dataset._layer import author_stage_metadata
@@ -715,7 +688,7 @@ def _build_stage(take, series, errors, vmax, metric, cam_objs, normals, clips, s
 
     # ---- per-frame values: main layer, or one clip layer per chunk of `clips` frames
     chunk = clips if clips else F
-    clip_dir = staging.dir / f"{stem}_clips"
+    clip_dir, clip_name = sidecars.get("clips", (None, None))
     clip_paths = []
     if clips:
         clip_dir.mkdir()
@@ -746,7 +719,7 @@ def _build_stage(take, series, errors, vmax, metric, cam_objs, normals, clips, s
             if clips:
                 name = f"clip_{k:04d}.usdc"
                 _export_layer(target.GetRootLayer(), clip_dir / name)
-                clip_paths.append(f"./{stem}_clips/{name}")
+                clip_paths.append(f"./{clip_name}/{name}")
                 del target, prim
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
@@ -760,12 +733,12 @@ def _build_stage(take, series, errors, vmax, metric, cam_objs, normals, clips, s
         for name, cam in cam_objs.items():
             camera_to_usd(stage, f"{CAMERAS}/{name}", cam)
     if plate_cam is not None:
-        _author_plate(stage, cam_objs[plate_cam], series, plate_files, staging.dir / f"{stem}_plate",
-                      f"./{stem}_plate", start)
+        plate_dir, plate_name = sidecars["plate"]
+        _author_plate(stage, cam_objs[plate_cam], series, plate_files, plate_dir, f"./{plate_name}", start)
     layer = stage.GetRootLayer()
     del stage, geom, root
     if clips:
-        _author_clip_metadata(layer, clip_paths, chunk, start, F, stem)
+        _author_clip_metadata(layer, clip_paths, chunk, start, F, clip_name)
     return layer
 
 
@@ -853,7 +826,7 @@ def _write_manifest(clip_dir: Path, clip_paths: list[str]) -> None:
     _export_layer(manifest, clip_dir / "manifest.usda")
 
 
-def _author_clip_metadata(layer, clip_paths, chunk, start, F, stem) -> None:
+def _author_clip_metadata(layer, clip_paths, chunk, start, F, folder: str) -> None:
     """``clips`` metadata on /Take/Geometry, authored on the layer itself: authoring it through a live
     stage would make USD try (and fail, loudly) to open the clips relative to the anonymous layer."""
     from pxr import Sdf, Vt
@@ -864,7 +837,7 @@ def _author_clip_metadata(layer, clip_paths, chunk, start, F, stem) -> None:
         "primPath": GEOMETRY,
         "active": Vt.Vec2dArray([(float(start + k * chunk), float(k)) for k in range(len(clip_paths))]),
         "times": Vt.Vec2dArray([(t0, t0), (t1, t1)]),  # clip time = stage time
-        "manifestAssetPath": Sdf.AssetPath(f"./{stem}_clips/manifest.usda"),
+        "manifestAssetPath": Sdf.AssetPath(f"./{folder}/manifest.usda"),
     }})
 
 
@@ -941,37 +914,50 @@ def _author_plate(stage, cam, series, files, folder: Path, rel: str, start: int)
     binding.Bind(mat)
 
 
-def _write(layer, out: Path, staging: _Staging, sidecars, is_usdz, overwrite, validate, result) -> list[Path]:
-    """Write the root layer (and sidecars) atomically; validate before the final rename."""
-    from liplab.io_utils import atomic_path
-
-    files = []
+def _write(layer, out: Path, unit, sidecars: dict, is_usdz, validate, result) -> list[Path]:
+    """Write the root layer and install the sidecars as one unit (:class:`liplab.io_utils.UnitWriter`):
+    validated before the rename that commits it; old sidecar folders of ``out`` go after the commit."""
     if is_usdz:
         from pxr import Sdf
 
-        inner = staging.dir / f"{out.stem}.usdc"
+        inner = unit.dir / f"{out.stem}.usdc"
         _export_layer(layer, inner)
-        with atomic_path(out, overwrite=overwrite) as tmp:
+
+        def write_package(tmp: Path) -> None:
             writer = Sdf.ZipFileWriter.CreateNew(str(tmp))
             writer.AddFile(str(inner), inner.name)  # the root layer must come first
-            for name in sidecars:
-                for f in sorted((staging.dir / name).rglob("*")):
+            for folder, name in sidecars.values():
+                for f in sorted(folder.rglob("*")):
                     if f.is_file():
-                        writer.AddFile(str(f), f.relative_to(staging.dir).as_posix())
+                        writer.AddFile(str(f), f"{name}/{f.relative_to(folder).as_posix()}")
             if not writer.Save():
                 raise InputError(f"could not write the package {out}")
             del writer
             if validate:
                 result.warnings = _validate(tmp, out)
+
+        unit.commit(write_package)
         return [out]
-    for name in sidecars:
-        final = staging.install(name, overwrite)
-        files += sorted(f for f in final.rglob("*") if f.is_file())
-    with atomic_path(out, overwrite=overwrite) as tmp:
+
+    def write_layer(tmp: Path) -> None:
         _export_layer(layer, tmp)
         if validate:
             result.warnings = _validate(tmp, out)
+
+    unit.commit(write_layer, remove=old_sidecars(out) if unit.overwrite else [])
+    files = []
+    for _, name in sidecars.values():
+        files += sorted(f for f in (out.parent / name).rglob("*") if f.is_file())
     return [out] + files
+
+
+def old_sidecars(out: Path) -> list[str]:
+    """Sidecar folders an earlier export to ``out`` may have written: ``<stem>_plate`` / ``<stem>_clips``,
+    or ``-2``, ``-3``... versions of them (a re-export writes beside the old set, see UnitWriter)."""
+    import re
+
+    pat = re.compile(rf"^{re.escape(out.stem)}_(plate|clips)(-\d+)?$")
+    return sorted(p.name for p in out.parent.iterdir() if pat.match(p.name) and p.is_dir())
 
 
 def _validate(tmp: Path, out: Path) -> list[str]:
