@@ -516,6 +516,8 @@ def train(dataset, *, subjects: str | None, takes: str | None = "train_*", regre
           feature_set: str = "combined", rotation_compensation: bool = False, sigma=None, lam=None,
           prototype_stride=None, out: str | Path, overwrite: bool = False, executor=None) -> tuple[CorrectionModel, dict]:
     """Train a correction model on the chosen takes and save it (`liplab train`)."""
+    from liplab.io_utils import check_output_file
+    check_output_file(out, overwrite=overwrite, what="model file")  # before the training, not after it
     from liplab.dataset.select import select_takes
 
     out = Path(out)

@@ -14,15 +14,19 @@ from liplab.dataset.exr import write_exr
 from liplab.dataset.images import write_image
 
 
+def _strip(T):
+    """T triangles of a strip (proper, distinct, manifold): what validate accepts."""
+    return np.array([[i, i + 1, i + 2] for i in range(T)])
+
+
 def _dataset(tmp_path, F=4):
     ds = Dataset.create(tmp_path / "ds", recipe_text="name = 'unit'\n")
     subj = ds.add_subject("S1")
     rng = np.random.default_rng(0)
-    subj.write_reference(rng.standard_normal((10, 3)), rng.integers(0, 10, (8, 3)),
-                         landmarks=rng.standard_normal((68, 3)))
+    subj.write_reference(rng.standard_normal((10, 3)), _strip(8), landmarks=rng.standard_normal((68, 3)))
     take = subj.create_take("T1", fps=30, start=10)
-    take.write_mesh("GroundTruth", rng.standard_normal((F, 20, 3)).astype(np.float32), rng.integers(0, 20, (9, 3)))
-    take.write_mesh("Coarse", rng.standard_normal((F, 12, 3)).astype(np.float32), rng.integers(0, 12, (5, 3)))
+    take.write_mesh("GroundTruth", rng.standard_normal((F, 20, 3)).astype(np.float32), _strip(9))
+    take.write_mesh("Coarse", rng.standard_normal((F, 12, 3)).astype(np.float32), _strip(5))
     take.write_frame_data("Tracker/Coarse", "weights", rng.random((F, 75)).astype(np.float32))
     take.write_camera(PinholeCamera.look_at([0, 0, 60], [0, 0, 0], fx=50, width=16, height=12, name="mono"))
     frames, contours = [], []
@@ -115,7 +119,7 @@ def _lens(stage):
     (_escape, "escape the dataset root"),
     (_units, "metersPerUnit is 1.0, expected 0.01"),
     (_quads, "Coarse: 3 faces are not triangles"),
-    (_index, "face indices 0..99 outside 0..11"),
+    (_index, "face indices 1..99 outside 0..11"),
     (_lens, "USD lens attributes disagree with liplab:K"),
 ])
 def test_damaged_take_is_reported(cli, tmp_path, damage, expected):

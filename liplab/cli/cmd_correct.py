@@ -27,9 +27,27 @@ def add_arguments(p):
     add_parallel(p)
 
 
+def _check_poses(args) -> None:
+    """Before any correction: every selected take's tracker poses are similarity transforms (the
+    correction inverts them; a malformed one would only fail deep inside)."""
+    from liplab.dataset.select import select_takes
+    from liplab.dataset.take import pose_problem
+    from liplab.errors import InputError
+
+    _, pairs = select_takes(args.target, subjects=args.subjects, takes=args.takes)
+    for sub, name in pairs:
+        take = sub.take(name)
+        if "pose" in take.frame_data("Tracker/Coarse"):
+            problem = pose_problem(take.read_frame_data("Tracker/Coarse", "pose"))
+            if problem:
+                raise InputError(f"take {sub.name}/{name}: Tracker/Coarse pose {problem}")
+
+
 def run(args) -> int:
     from liplab.correction import correct
     from liplab.log import log
+
+    _check_poses(args)
 
     executor = None
     if args.workers is not None or args.scheduler is not None:

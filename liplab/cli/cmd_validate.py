@@ -11,9 +11,12 @@ DESCRIPTION = """Validate a dataset folder, a subject folder, a take (.usdc) or 
 liplab's checks: stage metadata (cm, Y up, fps, frame range, default prim),
 triangle topology and index ranges, finite points, one frame count for every
 series, cameras, asset paths inside the dataset root and present on disk, image
-sizes against the cameras. Then every validator registered with
-pxr.UsdValidation. Exit status: 0 clean, 1 errors found (or warnings with
---strict), 2 the path could not be read."""
+sizes against the cameras, proper manifold triangles, tracker poses, and what
+interrupted writers left behind (temporary files, staging folders, per-frame
+folders no take references), which --fix removes (never what a running liplab
+process holds). Then every validator registered with pxr.UsdValidation.
+Exit status: 0 clean, 1 errors found (or warnings with --strict), 2 the path
+could not be read."""
 
 
 def add_arguments(p):
@@ -22,12 +25,17 @@ def add_arguments(p):
     p.add_argument("--quick", action="store_true", help="skip reading every frame's points (NaN/Inf check)")
     p.add_argument("--no-usd-validators", dest="usd_validators", action="store_false",
                    help="run only liplab's own checks")
+    p.add_argument("--fix", action="store_true",
+                   help="remove what interrupted writers left (temporary files, staging folders, orphaned "
+                        "per-frame folders); finish or undo interrupted exports")
 
 
 def run(args) -> int:
     from liplab.dataset.validate import validate_path
 
-    report = validate_path(args.path, usd_validators=args.usd_validators, deep=not args.quick)
+    report = validate_path(args.path, usd_validators=args.usd_validators, deep=not args.quick, fix=args.fix)
+    for path in report.fixed:
+        print(f"fixed: removed {path}")
     for issue in report.issues:
         print(issue)
     n_err, n_warn = len(report.errors), len(report.warnings)

@@ -93,6 +93,10 @@ def describe(path: str | Path) -> dict:
         raise InputError(f"not found: {path}")
     if path.is_file() and path.suffix == ".usdc":
         return {"take": describe_take(Take.open(path))}
+    if path.is_file() and path.name == "subject.usda":
+        path = path.parent
+    elif path.is_file() and path.name != "dataset.usda":
+        raise InputError(f"{path} is not a dataset folder, a subject folder or a take file (.usdc)")
     if path.is_dir() and (path / "subject.usda").is_file() and (path.parent / "dataset.usda").is_file():
         ds = Dataset.open(path.parent)
         return {"dataset": str(ds.root), "subjects": {path.name: describe_subject(ds.subject(path.name))}}

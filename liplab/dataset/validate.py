@@ -5,8 +5,12 @@ topology (triangles, indices in range, one vertex count for all frames),
 finite points, one frame count for every series of a take, time samples once
 per frame, cameras readable and consistent, every asset inside the dataset
 root and present on disk (first/last image size against the camera), category
-labels per frame, leftover temporary files. Then every validator registered
-with ``pxr.UsdValidation`` runs on each layer's stage (``UsdUtils.ComplianceChecker``
+labels per frame, proper manifold triangles (no repeated vertex, no duplicate,
+no edge of more than two triangles, no zero area), tracker poses that are
+similarity transforms, and debris of interrupted writers (temporary files,
+staging folders, per-frame folders no take references: :mod:`liplab.dataset.debris`),
+which ``fix=True`` removes. Then every validator registered with
+``pxr.UsdValidation`` runs on each layer's stage (``UsdUtils.ComplianceChecker``
 no longer exists in usd-core 26).
 """
 
@@ -36,6 +40,7 @@ class Issue:
 class Report:
     checked: list[str] = field(default_factory=list)
     issues: list[Issue] = field(default_factory=list)
+    fixed: list[str] = field(default_factory=list)  # debris removed by fix=True
 
     def error(self, where, msg):
         self.issues.append(Issue(ERROR, str(where), msg))
@@ -52,35 +57,52 @@ class Report:
         return [i for i in self.issues if i.severity == WARNING]
 
 
-def validate_path(path: str | Path, *, usd_validators: bool = True, deep: bool = True) -> Report:
-    """Validate a dataset folder, a subject folder, a take (.usdc) or any USD layer."""
+def validate_path(path: str | Path, *, usd_validators: bool = True, deep: bool = True,
+                  fix: bool = False) -> Report:
+    """Validate a dataset folder, a subject folder, a take (.usdc) or any USD layer; with ``fix``, remove
+    the debris of interrupted writers found there (never anything a live writer holds)."""
+    from liplab.dataset import debris
+
     path = Path(path)
     report = Report()
     if not path.exists():
         raise InputError(f"nothing to validate: {path} does not exist")
     if path.is_dir() and (path / "dataset.usda").is_file():
         _validate_dataset(path, report, usd_validators, deep)
+        found = debris.find(path)
     elif path.is_dir() and (path / "subject.usda").is_file():
         _validate_subject_dir(path, report, usd_validators, deep)
+        found = debris.find(path)
     elif path.is_file() and path.name == "dataset.usda":
         _validate_dataset(path.parent, report, usd_validators, deep)
-    elif path.is_file() and path.suffix in (".usd", ".usda", ".usdc"):
+        found = debris.find(path.parent)
+    elif path.is_file() and path.suffix in (".usd", ".usda", ".usdc", ".usdz"):
         from liplab.dataset._layer import open_layer
 
+        found = debris.find_beside(path)
         try:
-            layer = open_layer(path)
+            layer = open_layer(path) if path.suffix != ".usdz" else None
         except InputError as err:
             report.error(path, str(err))
-            return report
-        if layer.GetPrimAtPath("/Take") is not None:
+            layer = None
+        if layer is not None and layer.GetPrimAtPath("/Take") is not None and \
+                layer.GetAttributeAtPath("/Take.liplab:format") is not None and \
+                layer.GetAttributeAtPath("/Take.liplab:format").default == "liplab-take":
             _validate_take(path, report, usd_validators, deep)
-        else:
+        elif layer is not None or path.suffix == ".usdz":
             report.checked.append(str(path))
-            _stage_metadata(path, layer, report, None)
+            if layer is not None:
+                _stage_metadata(path, layer, report, None)
             if usd_validators:
                 _usd_validation(path, report)
     else:
         raise InputError(f"{path} is not a liplab dataset, subject folder or USD file")
+    if fix and found:
+        removed = debris.remove(found)
+        report.fixed = [str(d.path) for d in removed]
+        found = [d for d in found if d not in removed]
+    for d in found:
+        report.warning(d.path, d.message)
     return report
 
 
@@ -129,8 +151,6 @@ def _validate_subject_dir(folder: Path, report: Report, usd_validators: bool, de
             _usd_validation(spath, report)
     for take in sorted(p for p in folder.glob("*.usdc") if not p.name.startswith(".")):
         _validate_take(take, report, usd_validators, deep)
-    for tmp in sorted(folder.glob(".*.tmp.*")):
-        report.warning(tmp, "leftover temporary file of an interrupted write (safe to delete)")
 
 
 def _check_reference(where: Path, layer, report: Report) -> None:
@@ -145,7 +165,8 @@ def _check_reference(where: Path, layer, report: Report) -> None:
     pts = np.asarray(mesh.GetPointsAttr().Get() or [], dtype=np.float32).reshape(-1, 3)
     counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get() or [])
     idx = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [])
-    _check_topology(where, "Reference", len(pts), counts, idx, report)
+    if _check_topology(where, "Reference", len(pts), counts, idx, report):
+        _check_areas(where, "Reference", pts, idx, report)
     if not np.isfinite(pts).all():
         report.error(where, "reference points have NaN or Inf coordinates")
 
@@ -201,7 +222,25 @@ def _check_topology(where, which: str, V: int, counts, idx, report: Report) -> b
     if V and (np.min(idx) < 0 or np.max(idx) >= V):
         report.error(where, f"{which}: face indices {np.min(idx)}..{np.max(idx)} outside 0..{V - 1}")
         return False
+    from liplab.dataset.take import topology_problem
+
+    problem = topology_problem(np.asarray(idx).reshape(-1, 3))
+    if problem:
+        report.error(where, f"{which}: {problem}")
+        return False
     return True
+
+
+def _check_areas(where, which: str, points, idx, report: Report) -> None:
+    from liplab.dataset.take import zero_area_triangles
+
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if not len(pts) or not np.isfinite(pts).all():
+        return
+    bad = zero_area_triangles(pts, np.asarray(idx).reshape(-1, 3))
+    if bad.size:
+        report.error(where, f"{which}: {bad.size} degenerate triangle(s) with zero area in the first frame "
+                            f"(first: triangle {int(bad[0])})")
 
 
 def _validate_take(path: Path, report: Report, usd_validators: bool, deep: bool) -> None:
@@ -238,6 +277,8 @@ def _validate_take(path: Path, report: Report, usd_validators: bool, deep: bool)
         V = len(first) if first is not None else 0
         if not _check_topology(path, which, V, counts, idx, report):
             continue
+        if first is not None:
+            _check_areas(path, which, first, idx, report)
         if mesh.GetSubdivisionSchemeAttr().Get() != UsdGeom.Tokens.none:
             report.warning(path, f"{which}: subdivisionScheme is not 'none' (DCC tools will subdivide it)")
         if layer.GetNumTimeSamplesForPath(mp.AppendProperty("extent")) != \
@@ -267,6 +308,15 @@ def _validate_take(path: Path, report: Report, usd_validators: bool, deep: bool)
             report.warning(path, f"camera {cam} has {', '.join(kinds)} assets but no calibration")
         for kind in kinds:
             _check_assets(path, take, cam, kind, size, report)
+    if "pose" in take.frame_data("Tracker/Coarse"):
+        from liplab.dataset.take import pose_problem
+
+        try:
+            problem = pose_problem(take.read_frame_data("Tracker/Coarse", "pose"))
+        except InputError as err:
+            problem = str(err)
+        if problem:
+            report.error(path, f"Tracker/Coarse pose {problem}")
     cats = take.categories()
     if cats is not None and n and len(cats) != n:
         report.error(path, f"{len(cats)} category labels for {n} frames")

@@ -23,6 +23,7 @@ import numpy as np
 
 from liplab.dataset.select import select_names
 from liplab.errors import InputError
+from liplab.io_utils import path_lock
 from liplab.inpaint.frame import (InkMap, InpaintParams, LipMesh, build_reference_texture, detect_ink, fill_frame,
                                   prepare_frame)
 from liplab.inpaint.texture import LipTexture
@@ -260,6 +261,8 @@ def inpaint_take(take, ref: Reference, *, camera: str = "mono", overwrite: bool 
     if tmp_dir.exists():
         shutil.rmtree(tmp_dir)
     tmp_dir.mkdir()
+    staging_lock = path_lock(tmp_dir)   # held while this runs: validate --fix leaves a live staging alone
+    staging_lock.__enter__()
     pool = ThreadPoolExecutor(max_workers=2)    # PNG encoding beside the computation
     pending = []
     try:
@@ -285,6 +288,8 @@ def inpaint_take(take, ref: Reference, *, camera: str = "mono", overwrite: bool 
         pool.shutdown(wait=True, cancel_futures=True)      # running writes end before their folder goes
         shutil.rmtree(tmp_dir, ignore_errors=True)
         raise
+    finally:
+        staging_lock.__exit__(None, None, None)
     pool.shutdown(wait=True)
     n = count
     take.write_assets(camera, KIND, [take.default_asset_path(camera, KIND, f) for f in range(n)])
@@ -310,9 +315,12 @@ def inpaint_dataset(root: str | os.PathLike, *, subjects: list[str] | None = Non
     if not todo:
         return summary
     # Refuse before any work when a reference is missing or an existing result would be overwritten.
+    from liplab.dataset.convert import check_dataset_writable
+
     for sname, tnames in todo:
         subj = ds.subject(sname)
         check_reference(subj)
+        check_dataset_writable(ds.root, sname, subj.dir / "frames_inpainted" / camera)
         if not overwrite:
             for tname in tnames:
                 t = subj.take(tname)

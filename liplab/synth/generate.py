@@ -34,7 +34,7 @@ import numpy as np
 
 from liplab import __version__
 from liplab.errors import InputError
-from liplab.io_utils import atomic_write_text
+from liplab.io_utils import atomic_write_text, path_lock
 from liplab.log import log, progress
 from liplab.synth import face as fm
 from liplab.synth import performance as pf
@@ -319,6 +319,46 @@ def _check_out(out: Path, overwrite: bool) -> None:
             raise InputError(f"cannot create {out.parent}: {err.strerror}") from None
 
 
+def _remove_stale_builds(out: Path) -> None:
+    """What killed runs for ``out`` left beside it: half-built datasets ``.NAME.building-PID`` (removed)
+    and the previous dataset moved aside for the final swap, ``.NAME.old-PID`` (put back if ``out`` is
+    missing, else removed). A running build holds the lock of its folder and is left alone."""
+    import glob
+
+    from liplab.io_utils import LockBusy
+
+    def alive(pid: str) -> bool:
+        try:
+            with path_lock(out.parent / f".{out.name}.building-{pid}", blocking=False):
+                return False
+        except LockBusy:
+            return True
+
+    for old in sorted(out.parent.glob(f".{glob.escape(out.name)}.old-*")):
+        pid = old.name.rsplit("-", 1)[1]
+        if alive(pid):
+            continue
+        if not out.exists():
+            os.replace(old, out)  # killed between the two renames of the swap: the old dataset comes back
+        else:
+            shutil.rmtree(old, ignore_errors=True)
+    for tmp in sorted(out.parent.glob(f".{glob.escape(out.name)}.building-*")):
+        if tmp.is_dir() and not alive(tmp.name.rsplit("-", 1)[1]):
+            log(f"removing {tmp} (left by an interrupted liplab synth)")
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _check_space(rec, out: Path) -> None:
+    """Refuse before rendering when the frames alone would not fit on the disk of ``out``."""
+    w, h = rec.sizes["mono_size"]
+    frames = sum(t.n_frames for t in rec.takes)
+    need = int(frames * w * h * 3 * 0.5)  # PNG of rendered faces: about half the raw RGB size
+    free = shutil.disk_usage(out.parent).free
+    if need > free:
+        raise InputError(f"the recipe's {frames:,} frames of {w}x{h} need about {need / 1e9:.1f} GB but "
+                         f"{out.parent} has {free / 1e9:.1f} GB free")
+
+
 @functools.lru_cache(maxsize=2)
 def _world(recipe_path: str, profile: str) -> World:
     """Per-process cache: topology, labels, landmarks and the tracker model of a recipe profile."""
@@ -383,12 +423,16 @@ def generate(recipe_path: str | os.PathLike, out: str | os.PathLike, *, profile:
         unknown = sorted(set(subjects) - set(rec.subjects))
         if unknown:
             raise InputError(f"recipe has no subject(s) {', '.join(unknown)}; it has {', '.join(rec.subjects)}")
+    _check_space(rec, out)
     timer = Timer()
     t_all = time.perf_counter()
+    _remove_stale_builds(out)
     tmp = out.parent / f".{out.name}.building-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
+    build_lock = path_lock(tmp)  # held until the end: a later run sees this build is alive
+    build_lock.__enter__()
     try:
         with timer.stage("setup"):
             world = _world(recipe_path, profile)
@@ -443,5 +487,7 @@ def generate(recipe_path: str | os.PathLike, out: str | os.PathLike, *, profile:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        build_lock.__exit__(None, None, None)
     log(f"wrote dataset {out} ({n_frames} frames, {len(chosen)} subjects) in {total:.1f} s")
     return prov
