@@ -37,6 +37,8 @@ def atomic_path(final: str | os.PathLike, *, overwrite: bool = True) -> Iterator
         raise InputError(f"output folder does not exist: {folder}")
     if not os.access(folder, os.W_OK):
         raise InputError(f"output folder is not writable: {folder}")
+    if final.is_dir():
+        raise InputError(f"{final} is a folder, expected a file name")
     if final.exists() and not overwrite:
         raise InputError(f"{final} already exists (use --overwrite to replace it)")
     tmp_path = None

@@ -214,6 +214,8 @@ def convert_npz(file: str | os.PathLike, *, dataset, subject: str, take: str, wh
         raise InputError(f"{file}: 'points' must have shape (frames, V, 3), got {points.shape}")
     if not np.issubdtype(points.dtype, np.number):
         raise InputError(f"{file}: 'points' must be numeric")
+    if points.shape[0] == 0 or points.shape[1] == 0:
+        raise InputError(f"{file}: 'points' has no frames or no vertices, shape {points.shape}")
     points = points.astype(np.float32) * np.float32(scale)
     if not np.isfinite(points).all():
         bad = int(np.flatnonzero(~np.isfinite(points).all(axis=(1, 2)))[0])
@@ -338,6 +340,7 @@ def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: 
     old_dirs = _asset_dirs(previous) if previous is not None else set()
     final_base = t.default_asset_dir(camera, kind)
     cam_dir = final_base.parent
+    made = [d for d in (cam_dir.parent, cam_dir) if not d.exists()]  # removed again if this fails
     cam_dir.mkdir(parents=True, exist_ok=True)
     _remove_stale_imports(cam_dir, take)
     staging = Path(tempfile.mkdtemp(prefix=f".{take}.import-", dir=cam_dir))
@@ -366,6 +369,9 @@ def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: 
         shutil.rmtree(staging, ignore_errors=True)
         if out_dir is not None and out_dir.is_dir() and not staging.exists():
             shutil.rmtree(out_dir, ignore_errors=True)  # ours, and the take was not switched to it
+        for d in reversed(made):
+            with contextlib.suppress(OSError):
+                d.rmdir()  # only if still empty
         raise
     removed = _remove_unreferenced(old_dirs, t)
     s = Summary(t.path)
