@@ -20,3 +20,25 @@ class InputError(LiplabError):
 
 class SolveError(LiplabError):
     """A numerical solve could not be done (singular system, missing constraint)."""
+
+
+class _Interrupt:
+    """Whether the CLI received Ctrl-C or SIGTERM. The signal becomes a KeyboardInterrupt wherever Python
+    happens to be; inside a library (an import, a C extension calling back) it can come out as another
+    exception, so code that catches exceptions to retry or to carry on asks :func:`interrupted` first."""
+
+    requested = False
+
+
+def request_interrupt(signum=None, frame=None):
+    """Signal handler of the CLI for SIGINT and SIGTERM."""
+    _Interrupt.requested = True
+    raise KeyboardInterrupt
+
+
+def interrupted() -> bool:
+    return _Interrupt.requested
+
+
+def reset_interrupt() -> None:
+    _Interrupt.requested = False

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from liplab.errors import LiplabError
+from liplab.errors import LiplabError, interrupted
 from liplab.log import log, progress
 
 SINGLE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
@@ -206,8 +206,12 @@ def _with_retries(t: Task, retries: int):
         try:
             return t.fn(*t.args)
         except LiplabError:
+            if interrupted():
+                raise KeyboardInterrupt from None
             raise                      # bad input: retrying cannot help
         except Exception as err:  # noqa: BLE001
+            if interrupted():          # Ctrl-C / SIGTERM that surfaced as another error: stop, do not retry
+                raise KeyboardInterrupt from None
             last = err
     raise LiplabError(f"{type(last).__name__}: {' '.join(str(last).split())}")
 

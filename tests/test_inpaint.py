@@ -264,7 +264,7 @@ def test_frame_of_the_wrong_size_is_a_clear_error_and_changes_nothing(dataset, c
     assert "train_02_pucker frame 7" in err and "300x240" in err and "320x240" in err
     take = Dataset.open(dataset).subject("S1").take("train_02_pucker")
     assert "frameInpainted" not in take.asset_kinds("mono")
-    assert not any((dataset / "S1" / "frames_inpainted" / "mono").iterdir())
+    assert not (dataset / "S1" / "frames_inpainted").exists()  # not even the folders made for the frames
 
 
 def test_report_needs_inpainted_takes(dataset):

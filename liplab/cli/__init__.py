@@ -23,7 +23,7 @@ import pkgutil
 import sys
 
 from liplab import __version__
-from liplab.errors import LiplabError
+from liplab.errors import LiplabError, interrupted, request_interrupt, reset_interrupt
 
 # Order in `liplab --help`: the pipeline order. Unknown modules go last.
 ORDER = ["synth", "convert", "info", "validate", "inpaint", "contours", "track", "correspond",
@@ -58,34 +58,51 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _term(signum, frame):
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
+    code = _main(argv)
+    if code == 130 and argv is None:
+        # The program itself (not a call from Python): the interrupt may have stopped a library in the
+        # middle of its import, and its exit handlers can then fail and turn exit status 130 into 1.
+        # Everything of ours is cleaned up already: flush and leave without them.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    return code
+
+
+def _main(argv: list[str] | None) -> int:
     import signal
 
     parser = build_parser()
     args = parser.parse_args(argv)
-    # kill (SIGTERM) unwinds like Ctrl-C: temporary files and staging folders are removed on the way out
-    try:
-        old_term = signal.signal(signal.SIGTERM, _term)
-    except ValueError:  # not the main thread (embedded use): leave signals alone
-        old_term = None
+    # Ctrl-C and kill (SIGTERM) unwind alike: temporary files and staging folders are removed on the way out
+    reset_interrupt()
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            if signal.getsignal(sig) is not signal.SIG_IGN:  # a background job ignores SIGINT: keep that
+                old[sig] = signal.signal(sig, request_interrupt)
+        except ValueError:  # not the main thread (embedded use): leave signals alone
+            pass
     try:
         return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        return _interrupted()
     except LiplabError as err:
+        if interrupted():  # an error the interrupt caused
+            return _interrupted()
         print(f"liplab: error: {err}", file=sys.stderr)
         return 2
     except OSError as err:  # the file system refused (permissions, space, read-only): the user can act
+        if interrupted():
+            return _interrupted()
         where = f" ({err.filename})" if err.filename else ""
         reason = err.strerror or " ".join(str(err).split()) or type(err).__name__
         print(f"liplab: error: {reason}{where}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("liplab: interrupted; nothing was left half-written", file=sys.stderr)
-        return 130
     except Exception as err:  # noqa: BLE001 - the user gets one line, developers get LIPLAB_DEBUG
+        if interrupted():  # the signal surfaced as another exception inside a library
+            return _interrupted()
         if os.environ.get("LIPLAB_DEBUG"):
             raise
         msg = " ".join(str(err).split()) or type(err).__name__
@@ -93,8 +110,13 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 3
     finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
+def _interrupted() -> int:
+    print("liplab: interrupted; nothing was left half-written", file=sys.stderr)
+    return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -307,31 +307,33 @@ def detect_take(root: str, models: str, subject: str, take_name: str, camera: st
     source = frame_source(take, camera)
     paths = take.assets(camera, source)
     lm = _landmarks(take, camera, len(paths))
-    outdir = take.default_asset_dir(camera, KIND)
-    outdir.mkdir(parents=True, exist_ok=True)
+    from liplab.dataset import assets
+
     name = f"liplab.contours boosted {dets['outer'].backend} ({cond})"
     written, failed = [], 0
-    for i in progress(range(len(paths)), desc=f"contours {subject}/{take_name}", total=len(paths)):
-        img = read_image(paths[i])
-        header = {"camera": camera, "frame": i, "detector": name, "condition": cond, "source": source}
-        try:
-            roi = mouth_roi(lm[i], (img.shape[1], img.shape[0]))
-        except InputError:
-            roi = None
-        if roi is None:
-            H, W = img.shape[:2]
-            maps = {"inner": np.zeros((H, W), np.float32), "outer": np.zeros((H, W), np.float32)}
-            header["status"] = "no-landmarks"
-            failed += 1
-        else:
-            maps = detect(img, roi, dets)
-            header["status"] = "ok"
-            header["roi"] = ",".join(str(v) for v in roi)
-        path = outdir / f"{i:06d}.exr"
-        write_exr(path, {"inner": maps["inner"], "outer": maps["outer"]}, header, overwrite=True)
-        written.append(path)
-    take.write_assets(camera, KIND, written)
-    take.save()
+    # the maps go to a staging folder and are switched to with the take as one unit: a kill or an error
+    # leaves the take with its previous maps, complete
+    with assets.staging(take, camera, KIND) as outdir:
+        for i in progress(range(len(paths)), desc=f"contours {subject}/{take_name}", total=len(paths)):
+            img = read_image(paths[i])
+            header = {"camera": camera, "frame": i, "detector": name, "condition": cond, "source": source}
+            try:
+                roi = mouth_roi(lm[i], (img.shape[1], img.shape[0]))
+            except InputError:
+                roi = None
+            if roi is None:
+                H, W = img.shape[:2]
+                maps = {"inner": np.zeros((H, W), np.float32), "outer": np.zeros((H, W), np.float32)}
+                header["status"] = "no-landmarks"
+                failed += 1
+            else:
+                maps = detect(img, roi, dets)
+                header["status"] = "ok"
+                header["roi"] = ",".join(str(v) for v in roi)
+            path = outdir / f"{i:06d}.exr"
+            write_exr(path, {"inner": maps["inner"], "outer": maps["outer"]}, header, overwrite=True)
+            written.append(path.name)
+        assets.install(take, camera, KIND, outdir, written)
     return subject, take_name, cond, len(written), failed, time.perf_counter() - t0
 
 

@@ -27,16 +27,15 @@ import contextlib
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from liplab.dataset.take import ASSET_DIRS, Take, check_areas, mesh_path, pose_problem, take_lock
+from liplab.dataset.take import ASSET_DIRS, Take, check_areas, mesh_path, pose_problem
 from liplab.dataset.usd import Dataset, natural_key
 from liplab.errors import InputError
-from liplab.io_utils import atomic_path, check_writable_folder, fresh_dir, path_lock
+from liplab.io_utils import atomic_path, check_writable_folder, path_lock
 from liplab.log import log, progress
 
 DEFAULT_FPS = 30.0
@@ -310,10 +309,10 @@ def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: 
     """A folder of images or a video file -> per-frame ``kind`` assets of ``camera`` in a take.
 
     Frames are stored as PNG in a fresh folder ``<subject>/frames/<camera>/<take>[-N]``; PNG inputs are
-    copied byte for byte once decoded and checked. They are imported into a hidden staging folder
-    ``.<take>.import-XXXX`` beside it (locked while this runs), which becomes the fresh folder right
-    before the take switches to it: a kill leaves the take and its old frames as they were, and only
-    hidden debris that the next import of the take (or ``liplab validate --fix``) removes.
+    copied byte for byte once decoded and checked. They are imported into a staging folder and switched
+    to with the take as one unit (:mod:`liplab.dataset.assets`): a kill leaves the take and its old
+    frames as they were, and only debris that the next import of the take (or ``liplab validate --fix``)
+    removes.
     """
     from liplab.dataset._layer import check_identifier
 
@@ -336,57 +335,27 @@ def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: 
     if existing is not None and files is not None:
         _check_frames(existing, len(files), f"{source} ({len(files)} images)", replacing=replacing)
     check_dataset_writable(dataset, subject, Path(dataset) / subject / ASSET_DIRS[kind] / camera)
-    t, previous = target_take(dataset, subject, take, **rules)
-    old_dirs = _asset_dirs(previous) if previous is not None else set()
-    final_base = t.default_asset_dir(camera, kind)
-    cam_dir = final_base.parent
-    made = [d for d in (cam_dir.parent, cam_dir) if not d.exists()]  # removed again if this fails
-    cam_dir.mkdir(parents=True, exist_ok=True)
-    _remove_stale_imports(cam_dir, take)
-    staging = Path(tempfile.mkdtemp(prefix=f".{take}.import-", dir=cam_dir))
-    out_dir = None
-    try:
-        with path_lock(staging):  # alive: validate --fix leaves it alone
-            if files is not None:
-                paths, size = _import_image_folder(files, staging)
-            else:
-                paths, size = _import_video(source, staging)
-                _check_frames(t, len(paths), f"{source} ({len(paths)} video frames)", replacing=replacing)
-            if t.has_calibration(camera):
-                cam = t.read_camera(camera)
-                if (cam.width, cam.height) != size:
-                    raise InputError(f"{source}: images are {size[0]}x{size[1]} but camera {camera} is calibrated "
-                                     f"for {cam.width}x{cam.height}")
-            # the switch happens under the subject folder's lock: a cleanup of orphaned folders (which
-            # holds it) never sees the new folder before the take referencing it
-            with take_lock(t.path), path_lock(t.path.parent):
-                out_dir = fresh_dir(final_base)
-                paths = [out_dir / p.name for p in paths]
-                t.write_assets(camera, kind, paths)
-                os.replace(staging, out_dir)
-                t.save()
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        if out_dir is not None and out_dir.is_dir() and not staging.exists():
-            shutil.rmtree(out_dir, ignore_errors=True)  # ours, and the take was not switched to it
-        for d in reversed(made):
-            with contextlib.suppress(OSError):
-                d.rmdir()  # only if still empty
-        raise
-    removed = _remove_unreferenced(old_dirs, t)
+    t, _ = target_take(dataset, subject, take, **rules)
+    from liplab.dataset import assets
+
+    with assets.staging(t, camera, kind) as folder:
+        if files is not None:
+            paths, size = _import_image_folder(files, folder)
+        else:
+            paths, size = _import_video(source, folder)
+            _check_frames(t, len(paths), f"{source} ({len(paths)} video frames)", replacing=replacing)
+        if t.has_calibration(camera):
+            cam = t.read_camera(camera)
+            if (cam.width, cam.height) != size:
+                raise InputError(f"{source}: images are {size[0]}x{size[1]} but camera {camera} is calibrated "
+                                 f"for {cam.width}x{cam.height}")
+        out_dir, removed = assets.install(t, camera, kind, folder, [p.name for p in paths])
     s = Summary(t.path)
     s.add(f"wrote {len(paths)} {size[0]}x{size[1]} frames of camera {camera} to {out_dir} and their paths "
           f"({kind}) into {t.path}")
     if removed:
         s.add(f"removed {len(removed)} folder(s) of frames the take no longer references")
     return s
-
-
-def _remove_stale_imports(cam_dir: Path, take: str) -> None:
-    """Staging folders of earlier imports of ``take`` that were killed (their writer no longer holds them)."""
-    from liplab.dataset import debris
-
-    debris.remove([debris.Debris(p, "", "staging") for p in debris.staging_folders(cam_dir, take, debris.IMPORT)])
 
 
 def _import_image_folder(files: list[Path], out_dir: Path) -> tuple[list[Path], tuple[int, int]]:
@@ -454,49 +423,6 @@ def _import_video(source: Path, out_dir: Path) -> tuple[list[Path], tuple[int, i
     if total and len(paths) < total - 1:
         raise InputError(f"video {source}: decoding stopped at frame {len(paths)} of {total} (corrupt video?)")
     return paths, size
-
-
-def _asset_dirs(take: Take) -> set[Path]:
-    from liplab.dataset.debris import asset_dirs
-
-    return asset_dirs(take)
-
-
-def _remove_unreferenced(old_dirs: set[Path], take: Take) -> list[Path]:
-    """Remove folders of frames that ``take`` referenced before this conversion and no longer does, and
-    orphaned folders of earlier, killed conversions of the take.
-
-    Only liplab's own per-take folders qualify (``<subject>/<frames|frames_inpainted|contours>/<cam>/<take>``
-    or ``<take>-N``), and only when no take of the subject references them.
-    """
-    from liplab.dataset import debris
-
-    subject_dir = take.path.parent.resolve()
-    candidates = []
-    for d in old_dirs:
-        d = d.resolve()
-        try:
-            rel = d.relative_to(subject_dir)
-        except ValueError:
-            continue
-        parts = rel.parts
-        if (len(parts) == 3 and parts[0] in ASSET_DIRS.values() and take.name in debris.owner_names(parts[2])
-                and d.is_dir()):
-            candidates.append(d)
-    # the subject folder's lock: a conversion creating take <take>-N switches to its folder under it
-    with path_lock(subject_dir):
-        candidates += [d.resolve() for d in debris.orphan_dirs(subject_dir, take=take.name)]
-        if not candidates:
-            return []
-        keep = debris.referenced_dirs(subject_dir)
-        if keep is None:
-            return []  # cannot tell what an unreadable take references: delete nothing
-        removed = []
-        for d in dict.fromkeys(candidates):
-            if d not in keep and d.is_dir():
-                shutil.rmtree(d, ignore_errors=True)
-                removed.append(d)
-    return removed
 
 
 # ---------------------------------------------------------------------- cameras

@@ -5,9 +5,9 @@ final name (atomic writes) and never a take referencing a half-written set of fr
 folder no take references, and the take switches to it atomically). What it can leave:
 
 * temporary files ``.<name>.<random>.tmp<suffix>`` of an atomic write;
-* hidden staging folders: ``.<take>.import-XXXX`` (``convert images``), ``.<stem>.export-XXXX``
-  (``export``, see :class:`liplab.io_utils.UnitWriter`), ``.<take>.inpainting-<pid>`` /
-  ``.<take>.old-<pid>`` (``inpaint``);
+* hidden staging folders: ``.<take>.import-XXXX`` (per-frame files of ``convert images``, ``contours
+  detect`` and ``inpaint``, see :mod:`liplab.dataset.assets`), ``.<stem>.export-XXXX`` (``export``, see
+  :class:`liplab.io_utils.UnitWriter`), and those of older versions (``.<take>.inpainting-<pid>``);
 * orphaned per-frame folders ``<subject>/<frames|frames_inpainted|contours>/<cam>/<name>`` that no take
   references (a conversion killed after copying its frames, or after switching the take to them but
   before removing the old ones).
@@ -149,8 +149,8 @@ def _in_subject(subject_dir: Path) -> list[Debris]:
             continue
         for cam_dir in sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith(".")):
             for s in staging_folders(cam_dir, None, IMPORT):
-                out.append(Debris(s, "staging folder of an interrupted `liplab convert images` (safe to delete)",
-                                  "staging"))
+                out.append(Debris(s, "staging folder of an interrupted run writing per-frame files (convert "
+                                     "images, contours detect, inpaint; safe to delete)", "staging"))
             for s in sorted(p for p in cam_dir.iterdir() if p.is_dir() and _INPAINT.match(p.name)):
                 out.append(Debris(s, "staging folder of an interrupted `liplab inpaint` (safe to delete)", "staging"))
     for d in orphan_dirs(subject_dir):

@@ -14,7 +14,6 @@ failed take leaves the previous state of that take untouched.
 from __future__ import annotations
 
 import os
-import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -23,7 +22,6 @@ import numpy as np
 
 from liplab.dataset.select import select_names
 from liplab.errors import InputError
-from liplab.io_utils import path_lock
 from liplab.inpaint.frame import (InkMap, InpaintParams, LipMesh, build_reference_texture, detect_ink, fill_frame,
                                   prepare_frame)
 from liplab.inpaint.texture import LipTexture
@@ -255,47 +253,35 @@ def inpaint_take(take, ref: Reference, *, camera: str = "mono", overwrite: bool 
                              f"(use --overwrite to replace them)")
         if out_dir.exists() and any(out_dir.iterdir()):
             raise InputError(f"{out_dir} already holds inpainted frames (use --overwrite to replace them)")
-    n = take.num_frames
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp_dir = out_dir.parent / f".{out_dir.name}.inpainting-{os.getpid()}"
-    if tmp_dir.exists():
-        shutil.rmtree(tmp_dir)
-    tmp_dir.mkdir()
-    staging_lock = path_lock(tmp_dir)   # held while this runs: validate --fix leaves a live staging alone
-    staging_lock.__enter__()
+    from liplab.dataset import assets
+
+    params_attr = {**params.to_dict(), "map_frames": map_frames}
     pool = ThreadPoolExecutor(max_workers=2)    # PNG encoding beside the computation
     pending = []
+    count = 0
     try:
-        count = 0
-        for f, res in inpaint_frames(take, ref, camera=camera, params=params, map_frames=map_frames,
-                                     show_progress=show_progress, pool=pool):
-            pending.append(pool.submit(write_image, tmp_dir / take.default_asset_path(camera, KIND, f).name,
-                                       res.image))
-            if len(pending) > 4:
-                pending.pop(0).result()
-            count += 1
-        while pending:
-            pending.pop(0).result()
-        # swap the finished folder into place, then register (the take save is atomic too)
-        old = None
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
-            os.replace(out_dir, old)
-        os.replace(tmp_dir, out_dir)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        pool.shutdown(wait=True, cancel_futures=True)      # running writes end before their folder goes
-        shutil.rmtree(tmp_dir, ignore_errors=True)
-        raise
+        # the frames go to a staging folder and are switched to with the take as one unit: a kill or an
+        # error leaves the take with its previous inpainted frames, complete
+        with assets.staging(take, camera, KIND) as folder:
+            try:
+                for f, res in inpaint_frames(take, ref, camera=camera, params=params, map_frames=map_frames,
+                                             show_progress=show_progress, pool=pool):
+                    pending.append(pool.submit(write_image, folder / take.default_asset_path(camera, KIND, f).name,
+                                               res.image))
+                    if len(pending) > 4:
+                        pending.pop(0).result()
+                    count += 1
+                while pending:
+                    pending.pop(0).result()
+            except BaseException:
+                pool.shutdown(wait=True, cancel_futures=True)  # running writes end before their folder goes
+                raise
+            names = [take.default_asset_path(camera, KIND, f).name for f in range(count)]
+            assets.install(take, camera, KIND, folder, names, before_save=lambda t: t.write_attribute(
+                f"Capture/Cameras/{camera}", "inpaintParams", params_attr))
     finally:
-        staging_lock.__exit__(None, None, None)
-    pool.shutdown(wait=True)
-    n = count
-    take.write_assets(camera, KIND, [take.default_asset_path(camera, KIND, f) for f in range(n)])
-    take.write_attribute(f"Capture/Cameras/{camera}", "inpaintParams", {**params.to_dict(), "map_frames": map_frames})
-    take.save()
-    return n, time.perf_counter() - t0
+        pool.shutdown(wait=True)
+    return count, time.perf_counter() - t0
 
 
 def inpaint_dataset(root: str | os.PathLike, *, subjects: list[str] | None = None, takes: list[str] | None = None,
@@ -351,7 +337,7 @@ def _inpaint_subject(subj, tnames, camera, overwrite, params, show_progress) -> 
         n, secs = inpaint_take(take, ref, camera=camera, overwrite=overwrite, params=params,
                                show_progress=show_progress)
         rows.append((subj.name, tname, n, secs))
-        log(f"wrote {n} inpainted frames to {take.default_asset_dir(camera, KIND)} "
+        log(f"wrote {n} inpainted frames to {take.assets(camera, KIND)[0].parent} "
             f"({1000 * secs / max(n, 1):.0f} ms/frame)")
     return rows
 
