@@ -302,6 +302,7 @@ class UnitWriter:
         return self
 
     def __exit__(self, et, ev, tb) -> None:
+        settled = et is None
         try:
             if et is not None and self.dir is not None:
                 plan = _read_plan(self.dir)
@@ -314,8 +315,11 @@ class UnitWriter:
                     _undo(self.dir, self.folder)
                     with contextlib.suppress(FileNotFoundError):
                         self.tmp.unlink()
+                settled = True
         finally:
-            if self.dir is not None:
+            # a roll-back that did not finish (a second Ctrl-C) keeps the staging folder, and with it the
+            # moved-aside old sidecars, for recover_units
+            if self.dir is not None and settled:
                 shutil.rmtree(self.dir, ignore_errors=True)
             if self._lock is not None:
                 self._lock.__exit__(None, None, None)

@@ -29,8 +29,8 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-F_BIG, V_SIDE = 400, 40          # convert trials: a 400-frame take of a 40 x 40 grid (1,600 vertices)
-F_IMG, IMG = 200, (64, 48)       # frames of the convert-images and export trials
+F_BIG, V_SIDE = 1200, 40         # convert trials: a 1,200-frame take of a 40 x 40 grid (1,600 vertices)
+F_IMG, IMG = 400, (64, 48)       # frames of the export trials (the convert trials' images: F_BIG)
 TRIALS = {"convert npz": 5, "convert images": 5, "export": 6, "train": 4, "correct": 4}
 
 
@@ -51,10 +51,20 @@ def liplab(*argv, cwd, check=True):
     return r
 
 
-def timed(*argv, cwd) -> float:
-    t0 = time.monotonic()
-    liplab(*argv, cwd=cwd)
-    return time.monotonic() - t0
+def timed(*argv, cwd, runs: int = 3) -> float:
+    """Median wall time of ``runs`` uninterrupted runs (the first is cold)."""
+    times = []
+    for _ in range(runs):
+        t0 = time.monotonic()
+        liplab(*argv, cwd=cwd)
+        times.append(time.monotonic() - t0)
+    return float(np.median(times))
+
+
+def moment(rng, dur: float) -> float:
+    """A kill moment: uniform over the run, past the first quarter (imports only), a little beyond its
+    usual end (so that kills land on the last renames too; a run that finished first does not count)."""
+    return float(rng.uniform(0.25, 1.05)) * dur
 
 
 def killed_run(argv, cwd, at: float) -> bool:
@@ -214,7 +224,7 @@ def test_kill_trials(world):
     k = 1
     for op, n, dur in (("convert npz", TRIALS["convert npz"], t_npz), ("convert images", TRIALS["convert images"], t_img)):
         landed = 0
-        for attempt in range(4 * n):
+        for attempt in range(6 * n):
             if landed >= n:
                 break
             k += 1
@@ -224,7 +234,7 @@ def test_kill_trials(world):
             else:
                 new_src = frames_version(src, k, F_BIG)
                 argv = ["convert", "images", new_src, "--camera", "mono", *common]
-            at = float(rng.uniform(0.4, 1.0)) * dur
+            at = moment(rng, dur)
             trials += 1
             hit = killed_run(argv, d1, at)
             landed += hit
@@ -254,7 +264,7 @@ def test_kill_trials(world):
     versions, sources = {}, {0: frames_version(src, 0)}
     check_export(out, versions, sources)
     landed = 0
-    for attempt in range(4 * TRIALS["export"]):
+    for attempt in range(6 * TRIALS["export"]):
         if landed >= TRIALS["export"]:
             break
         k += 1
@@ -262,7 +272,7 @@ def test_kill_trials(world):
         liplab("convert", "images", sources[k], "--camera", "mono", *ecommon, cwd=d2)  # new frames to export
         before = out.read_bytes()
         before_version = check_export(out, versions, sources)
-        at = float(rng.uniform(0.4, 1.0)) * t_exp
+        at = moment(rng, t_exp)
         trials += 1
         hit = killed_run(export, d2, at)
         landed += hit
@@ -283,8 +293,7 @@ def test_kill_trials(world):
     # --- train (model file) and correct (a take), on the tracked quick dataset
     d3 = world["tracked"]
     ds3, model = d3 / "ds", d3 / "m.npz"
-    train = ["train", ds3, "--subjects", "S1,S4", "--sigma", "2", "--lam", "1", "--prototype-stride", "2",
-             "--out", model, "--overwrite"]
+    train = ["train", ds3, "--subjects", "S1,S4", "--out", model, "--overwrite"]
     t_train = timed(*train, cwd=d3)
     from liplab.modelio import load_model
 
@@ -296,12 +305,12 @@ def test_kill_trials(world):
     ref_pts = Dataset.open(ds3).subject("S5").take("test_01").read_mesh("Corrected/kt")
     for op, argv, dur, n in (("train", train, t_train, TRIALS["train"]), ("correct", correct, t_corr, TRIALS["correct"])):
         landed = 0
-        for attempt in range(4 * n):
+        for attempt in range(6 * n):
             if landed >= n:
                 break
             target = model if op == "train" else ds3 / "S5" / "test_01.usdc"
             old = target.read_bytes()
-            at = float(rng.uniform(0.4, 1.0)) * dur
+            at = moment(rng, dur)
             trials += 1
             hit = killed_run(argv, d3, at)
             landed += hit
