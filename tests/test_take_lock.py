@@ -130,6 +130,8 @@ def run_pairs(folder: Path, pairs: int, seed: int) -> dict:
 
 
 def _check(counts: dict, pairs: int, folder: Path) -> None:
+    print(f"{pairs} concurrent write pairs: {counts['both']} both landed, {counts['one_refused']} one refused "
+          f"clearly, {counts['lost']} lost updates")
     assert counts["lost"] == 0 and counts["bad"] == 0, counts["messages"]
     assert counts["both"] + counts["one_refused"] == pairs
     # the writers were serialized, so both landing is the rule; the dataset is clean afterwards
