@@ -952,11 +952,12 @@ def _write(layer, out: Path, unit, sidecars: dict, is_usdz, validate, result) ->
 
 
 def old_sidecars(out: Path) -> list[str]:
-    """Sidecar folders an earlier export to ``out`` may have written: ``<stem>_plate`` / ``<stem>_clips``,
-    or ``-2``, ``-3``... versions of them (a re-export writes beside the old set, see UnitWriter)."""
+    """Sidecar folders an earlier export to ``out`` may have written: ``<stem>_plate`` / ``<stem>_clips`` (mesh
+    export), ``<stem>_residual`` (blendshape rig), or ``-2``, ``-3``... versions of them (a re-export writes
+    beside the old set, see UnitWriter). A re-export replaces all of them, whichever kind wrote them."""
     import re
 
-    pat = re.compile(rf"^{re.escape(out.stem)}_(plate|clips)(-\d+)?$")
+    pat = re.compile(rf"^{re.escape(out.stem)}_(plate|clips|residual)(-\d+)?$")
     return sorted(p.name for p in out.parent.iterdir() if pat.match(p.name) and p.is_dir())
 
 

@@ -639,25 +639,26 @@ def export_blendshapes(take, out, *, model: str | None = None, correctives: int 
                        residual_max_cm=residual.max(axis=1), residual_mean_cm=residual.mean(axis=1), cameras=cams,
                        solve_seconds=solve_seconds, solve_iterations=iters, solve_fallback=fallback)
 
-    staging = None
+    from liplab.io_utils import UnitWriter
+
+    is_usdz = out.suffix == ".usdz"
     try:
-        try:
-            staging = ex._Staging(out.parent, stem)
+        with UnitWriter(out, "export", overwrite=overwrite) as unit:
+            # the residual folder is a sidecar of the rig file: installed with it as one unit (UnitWriter)
+            if not keep_residual:
+                sidecars = {}
+            elif is_usdz:  # packaged: the folder keeps its plain name inside the archive
+                sidecars = {"residual": (unit.dir / "new" / f"{stem}_residual", f"{stem}_residual")}
+            else:  # beside the file: a name the file being replaced does not use
+                sidecars = {"residual": unit.sidecar(f"{stem}_residual")}
             layer = _build_stage(take, which, fm, rig, result, cam_objs, stem,
-                                 f"./{stem}_residual/residual.usdc" if keep_residual else None)
+                                 f"./{sidecars['residual'][1]}/residual.usdc" if keep_residual else None)
             if keep_residual:
-                _write_residual_layer(take, which, fm, series, rig, result, staging.dir / f"{stem}_residual")
-            files = ex._write(layer, out, staging, sidecars, out.suffix == ".usdz", overwrite, validate, result)
+                _write_residual_layer(take, which, fm, series, rig, result, sidecars["residual"][0])
+            files = ex._write(layer, out, unit, sidecars, is_usdz, validate, result)
             del layer
-        except OSError as err:
-            raise ex._os_error(err, out) from None
-    except BaseException:
-        if staging is not None:
-            staging.rollback()
-        raise
-    finally:
-        if staging is not None:
-            staging.cleanup()
+    except OSError as err:
+        raise ex._os_error(err, out) from None
     result.files = files
     result.seconds = time.perf_counter() - t_start
     return result
