@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdUtils
 
+from liplab.colour import srgb_to_linear
 from liplab.dataset import Dataset
 from liplab.dataset import export as ex
 from liplab.dataset.validate import usd_validation_errors
@@ -253,7 +254,7 @@ def test_error_map_correspondence(built, out_dir):
         for i in range(len(err)):
             got = np.asarray(e_pv.Get(START + i))
             assert np.allclose(got, err[i], atol=1e-5), which
-            ref = ex.srgb_to_linear(matplotlib.colormaps["viridis"](got.astype(np.float64) / vmax)[:, :3])
+            ref = srgb_to_linear(matplotlib.colormaps["viridis"](got.astype(np.float64) / vmax)[:, :3])
             assert np.abs(np.asarray(c_pv.Get(START + i)) - ref).max() < 1e-6
     # the truth keeps a constant colour
     gt = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/Take/Geometry/GroundTruth")).GetPrimvar("displayColor")
@@ -563,6 +564,6 @@ def test_error_colors_are_viridis_linear():
 
     e = np.linspace(0, 2, 101)
     got = ex.error_colors(e, 1.0)
-    ref = ex.srgb_to_linear(matplotlib.colormaps["viridis"](np.clip(e, 0, 1))[:, :3])
+    ref = srgb_to_linear(matplotlib.colormaps["viridis"](np.clip(e, 0, 1))[:, :3])
     assert got.dtype == np.float32 and np.abs(got - ref).max() < 1e-6
     assert np.array_equal(got[50:], np.repeat(got[50:51], 51, axis=0))  # clipped above the range

@@ -363,11 +363,6 @@ def surface_distance(points: np.ndarray, truth: np.ndarray, truth_faces: np.ndar
     return out
 
 
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
 def error_colors(err: np.ndarray, vmax: float, cmap: str = COLORMAP) -> np.ndarray:
     """(..., 3) float32 *linear* RGB of errors ``err`` (cm) mapped over [0, vmax] by a matplotlib map.
 
@@ -375,6 +370,8 @@ def error_colors(err: np.ndarray, vmax: float, cmap: str = COLORMAP) -> np.ndarr
     then decoded from sRGB: USD colours are linear.
     """
     import matplotlib
+
+    from liplab.colour import srgb_to_linear
 
     m = matplotlib.colormaps[cmap]
     lut = srgb_to_linear(m(np.arange(m.N))[:, :3]).astype(np.float32)

@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from liplab.colour import linear_to_srgb, srgb8_table
 from liplab.errors import InputError
 from liplab.inpaint.texture import (LipTexture, atlas_for, occlusion_edges, push_pull, reference_samples, splat,
                                     uv_pixel_scale)
@@ -115,19 +116,8 @@ class FrameResult:
 
 
 # ------------------------------------------------------------------------------------ helpers
-def _srgb_to_linear_lut() -> np.ndarray:
-    s = np.arange(256, dtype=np.float64) / 255.0
-    return np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-_LIN = _srgb_to_linear_lut()         # sRGB code value -> linear
+_LIN = srgb8_table(np.float64)      # sRGB code value -> linear (decoded in float64)
 _LOG_LIN = np.log(np.maximum(_LIN, 1e-2)).astype(np.float32)
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """Linear [0, 1] → sRGB values in [0, 1] (float32)."""
-    x = np.clip(np.asarray(x, np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
 
 
 def _check_image(image: np.ndarray, camera, what: str) -> np.ndarray:
@@ -338,11 +328,12 @@ def prepare_frame(image: np.ndarray, points: np.ndarray, mesh: LipMesh, camera, 
     cols = (frags.cols[hit] - x0).astype(np.int64)
     uv = np.ascontiguousarray(frags.uv_c[:, hit].T)
     R = sample_texture(texture.texture, texture.atlas.to_unit(uv))
+    Rs = linear_to_srgb(np.asarray(R, np.float32))  # encoded in float32 arithmetic
     pix = frags.pix[hit]
     cosv = np.clip(-(frags.geo_normal_c[:, hit] * frags.view_c[:, hit]).sum(axis=0), 0.0, 1.0) ** 2
     return FrameData(image=img, roi=roi, h=h, w=w, k=rows * w + cols, pix=pix, rows=rows, cols=cols, edge=edge,
                      uv=uv, coords=np.stack([tc_all[hit], tr_all[hit], frags.depth_c[hit]], axis=1),
-                     R=R, Rs=linear_to_srgb(R), Fs=img.reshape(-1, 3)[pix].astype(np.float32) * np.float32(1 / 255),
+                     R=R, Rs=Rs, Fs=img.reshape(-1, 3)[pix].astype(np.float32) * np.float32(1 / 255),
                      weight=cosv.astype(np.float32), px_per_cm=float(camera.K[1, 1]) / max(zl, 1e-6))
 
 
