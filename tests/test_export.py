@@ -22,6 +22,7 @@ from liplab.dataset import Dataset
 from liplab.dataset import export as ex
 from liplab.dataset.validate import usd_validation_errors
 from liplab.errors import InputError
+from liplab.geometry.mesh import normals_block, vertex_normals
 
 ROOT = Path(__file__).resolve().parents[1]
 from conftest import ensure_quick  # noqa: E402
@@ -490,7 +491,7 @@ def test_pipeline_blocks_many_frames(tmp_path, workers, clips):
     from liplab.bench.suite_io import grid_sequence
 
     pts, faces = grid_sequence(40, 142)
-    assert ex._normals_block(len(faces)) == 8
+    assert normals_block(len(faces)) == 8
     rng = np.random.default_rng(3)
     coarse = (pts * 1.5 + rng.normal(0, 0.01, pts.shape)).astype(np.float32)
     take = Dataset.create(tmp_path / "ds").add_subject("S1").create_take("T1", fps=24, start=-3)
@@ -533,7 +534,7 @@ def test_vertex_normals_match_oracle(seed, frames, V):
     if len(faces) == 0:
         faces = np.array([[0, 1, 2]])
     pts = (rng.standard_normal((frames, V, 3)) * 10).astype(np.float32)
-    got = ex.vertex_normals(pts, faces, workers=2)
+    got = vertex_normals(pts, faces, dtype=np.float32, workers=2)
     for f in range(frames):
         ref = normals_oracle(pts[f], faces)
         ok = np.linalg.norm(ref, axis=1) > 0

@@ -102,6 +102,34 @@ def test_normals_areas_edges_adjacency(grid):
     assert (A != A.T).nnz == 0 and A.diagonal().sum() == 0
 
 
+def test_float32_vertex_normals_fast_path():
+    """The export's path: float32 arithmetic, the same bits whatever the thread count or block split, and
+    the float64 normals to float32 accuracy."""
+    from liplab.geometry.mesh import NormalsKernel, normals_block
+
+    V0, F, _ = sphere_patch(40, 40)
+    rng = np.random.default_rng(4)
+    pts = (V0[None] * rng.uniform(0.5, 2, (150, 1, 1)) + rng.normal(0, 0.05, (150, *V0.shape))).astype(np.float32)
+    one = vertex_normals(pts, F, dtype=np.float32, workers=1)
+    assert one.dtype == np.float32 and one.shape == pts.shape
+    assert normals_block(len(F)) < len(pts)  # several blocks
+    assert np.array_equal(vertex_normals(pts, F, dtype=np.float32, workers=3), one)
+    assert np.array_equal(vertex_normals(pts[37], F, dtype=np.float32), one[37])  # alone, in a block of one
+    assert np.array_equal(vertex_normals(pts[5:17], F, dtype=np.float32, workers=2), one[5:17])
+    np.testing.assert_allclose(one, vertex_normals(pts.astype(np.float64), F), atol=2e-6)
+    # the kernel's extents are the per-frame bounding boxes
+    k = NormalsKernel(F, len(V0), 8)
+    ext = np.empty((5, 2, 3), np.float32)
+    k.run(list(pts[:5]), None, ext)
+    assert np.array_equal(ext, np.stack([pts[:5].min(1), pts[:5].max(1)], axis=1))
+    # an isolated vertex keeps a zero normal in both precisions
+    Vi = np.vstack([V0, [[0.0, 0.0, 9.0]]])
+    assert not vertex_normals(Vi.astype(np.float32), F, dtype=np.float32)[-1].any()
+    assert not vertex_normals(Vi, F)[-1].any()
+    with pytest.raises(InputError, match="float64 or float32"):
+        vertex_normals(V0, F, dtype=np.int32)
+
+
 def test_boundary(grid):
     V, F = grid
     b = boundary_vertices(F, len(V))

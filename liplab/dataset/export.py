@@ -78,7 +78,6 @@ from __future__ import annotations
 import collections
 import os
 import shutil
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -87,6 +86,7 @@ from pathlib import Path
 import numpy as np
 
 from liplab.errors import InputError, LiplabError
+from liplab.geometry.mesh import NormalsKernel, normals_block
 from liplab.io_utils import UnitWriter
 from liplab.log import progress
 
@@ -206,132 +206,6 @@ def export_prim_name(which: str) -> str:
 
 
 # ---------------------------------------------------------------------- numerics
-def vertex_incidence(faces: np.ndarray, V: int):
-    """(V, T) sparse float32 vertex-triangle incidence (1 where vertex v is a corner of triangle t)."""
-    import scipy.sparse as sp
-
-    T = len(faces)
-    return sp.csr_matrix((np.ones(3 * T, np.float32), (faces.reshape(-1), np.repeat(np.arange(T), 3))),
-                         shape=(V, T))
-
-
-def _csr_matvecs():
-    """scipy's in-place CSR x dense kernel (Y += A X), or None if this scipy lacks it."""
-    try:
-        from scipy.sparse._sparsetools import csr_matvecs
-    except ImportError:  # pragma: no cover - private scipy API; fall back to A @ X
-        return None
-    return csr_matvecs
-
-
-class _NormalsKernel:
-    """Vertex normals and extents of blocks of frames of one topology, without per-block allocations.
-
-    Layout (3, V, C) per block of C frames: per coordinate, gathering the triangle corners is a row
-    gather of C contiguous floats, the cross product runs on contiguous (T, C) arrays and the scatter to
-    the vertices is a sparse (V, T) @ (T, C) product written in place. Every work array lives in a
-    per-thread workspace: allocating them per block costs more in page faults than the arithmetic.
-    """
-
-    def __init__(self, faces: np.ndarray, V: int, block: int):
-        faces = np.asarray(faces, dtype=np.int64)
-        self.V, self.T, self.C = V, len(faces), block
-        self.cols = tuple(np.ascontiguousarray(faces[:, k]) for k in range(3))
-        self.A = vertex_incidence(faces, V)
-        self._matvecs = _csr_matvecs()
-        self._local = threading.local()
-
-    def _ws(self) -> dict:
-        ws = getattr(self._local, "ws", None)
-        if ws is None:
-            V, T, C = self.V, self.T, self.C
-            ws = {"X": np.empty((3, V, C), np.float32), "g": np.empty((T, C), np.float32),
-                  "a": np.empty((3, T, C), np.float32), "b": np.empty((3, T, C), np.float32),
-                  "tmp": np.empty((T, C), np.float32), "n": np.empty((3, T, C), np.float32),
-                  "vn": np.empty((3, V, C), np.float32), "L": np.empty((V, C), np.float32),
-                  "Lt": np.empty((V, C), np.float32)}
-            self._local.ws = ws
-        return ws
-
-    def run(self, views, normals_out: np.ndarray | None, extent_out: np.ndarray) -> None:
-        """Frames ``views`` (n <= C arrays (V, 3)) -> ``extent_out`` (n, 2, 3) and ``normals_out`` (n, V, 3)."""
-        ws = self._ws()
-        n_frames = len(views)
-        X = ws["X"]
-        for c, v in enumerate(views):
-            X[:, :, c] = v.T
-        if n_frames < self.C:
-            X[:, :, n_frames:] = 0.0
-        Xv = X[:, :, :n_frames]
-        extent_out[:, 0, :] = Xv.min(axis=1).T
-        extent_out[:, 1, :] = Xv.max(axis=1).T
-        if normals_out is None:
-            return
-        g, a, b, tmp, n, vn = ws["g"], ws["a"], ws["b"], ws["tmp"], ws["n"], ws["vn"]
-        f0, f1, f2 = self.cols
-        for k in range(3):
-            np.take(X[k], f0, axis=0, out=g)
-            np.take(X[k], f1, axis=0, out=a[k])
-            a[k] -= g
-            np.take(X[k], f2, axis=0, out=b[k])
-            b[k] -= g
-        # face normals, |n| = twice the area, so their sum at a vertex is area-weighted
-        for k, (i, j) in enumerate(((1, 2), (2, 0), (0, 1))):
-            np.multiply(a[i], b[j], out=n[k])
-            np.multiply(a[j], b[i], out=tmp)
-            n[k] -= tmp
-        A = self.A
-        for k in range(3):
-            if self._matvecs is not None:
-                vn[k].fill(0.0)
-                self._matvecs(self.V, self.T, self.C, A.indptr, A.indices, A.data, n[k].reshape(-1),
-                              vn[k].reshape(-1))
-            else:  # pragma: no cover
-                vn[k] = A @ n[k]
-        L, Lt = ws["L"], ws["Lt"]
-        np.multiply(vn[0], vn[0], out=L)
-        for k in (1, 2):
-            np.multiply(vn[k], vn[k], out=Lt)
-            L += Lt
-        np.sqrt(L, out=L)
-        L[L == 0] = 1.0  # isolated vertices / fully degenerate rings keep a zero normal
-        np.divide(1.0, L, out=L)
-        for k in range(3):
-            vn[k] *= L
-            normals_out[:, :, k] = vn[k][:, :n_frames].T
-
-
-def _normals_block(T: int) -> int:
-    """Frames per block: ~320k triangle-frames keeps a block's work arrays in the cache."""
-    return int(np.clip(320_000 // max(T, 1), 8, 128))
-
-
-def vertex_normals(points: np.ndarray, faces: np.ndarray, *, workers: int = 2) -> np.ndarray:
-    """(F, V, 3) float32 area-weighted unit vertex normals of (F, V, 3) cm points, (T, 3) faces.
-
-    Frames are processed in blocks on ``workers`` threads (numpy and scipy release the GIL).
-    """
-    points = np.asarray(points, dtype=np.float32)
-    if points.ndim == 2:
-        return vertex_normals(points[None], faces, workers=workers)[0]
-    F, V = points.shape[:2]
-    C = _normals_block(len(faces))
-    kernel = _NormalsKernel(faces, V, C)
-    out = np.empty((F, V, 3), np.float32)
-    ext = np.empty((F, 2, 3), np.float32)
-
-    def job(a):
-        kernel.run(points[a:a + C], out[a:a + C], ext[a:a + C])
-
-    if workers <= 1 or F <= C:
-        for a in range(0, F, C):
-            job(a)
-    else:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            list(pool.map(job, range(0, F, C)))
-    return out
-
-
 def correspondence_error(points: np.ndarray, truth: np.ndarray, truth_faces: np.ndarray, tri: np.ndarray,
                          bary: np.ndarray) -> np.ndarray:
     """(F, V) cm distance of every vertex to its corresponding truth point.
@@ -750,7 +624,7 @@ class _Pipeline:
 
     def __init__(self, pool, series: dict, chunk: int, normals: bool, label: str, lookahead: int):
         self.pool, self.series, self.normals, self.label = pool, series, normals, label
-        self.kernels = {w: _NormalsKernel(s.faces, s.V, _normals_block(len(s.faces))) for w, s in series.items()}
+        self.kernels = {w: NormalsKernel(s.faces, s.V, normals_block(len(s.faces))) for w, s in series.items()}
         F = len(next(iter(series.values())).views)
         self.order = collections.deque(
             (w, a, min(a + self.kernels[w].C, c0 + chunk, F))  # blocks never straddle a clip boundary

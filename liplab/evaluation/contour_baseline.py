@@ -30,6 +30,7 @@ from liplab.correction import (SubjectContext, _apply, _invert_similarity, canon
                                face_mask, read_contour_maps)
 from liplab.errors import InputError
 from liplab.features import contour_samples, search_contours
+from liplab.geometry.mesh import vertex_normals
 from liplab.log import progress
 
 N_LIP_SHAPES = 30
@@ -131,11 +132,6 @@ class ContourBaseline:
         self.sector = np.minimum((ang / 360 * sectors).astype(int), sectors - 1)
         self.n_sectors = sectors
 
-    def _vertex_normals(self, V):
-        from liplab.geometry import vertex_normals
-
-        return vertex_normals(V, self.m.faces)
-
     def fit_take(self, take) -> np.ndarray:
         """(F, V, 3) world meshes of the baseline on a tracked take with contour maps."""
         cam = take.read_camera("mono")
@@ -193,7 +189,7 @@ class ContourBaseline:
                 rows_A.append(np.sqrt(self.cw) * Ao)
                 rows_b.append(np.sqrt(self.cw) * (ro + Ao @ x))
             # inner contour: occluding contour, re-picked from the current shape (flip-flop)
-            N = self._vertex_normals(Vw)
+            N = vertex_normals(Vw, self.m.faces)
             cand = self.inner_cand
             view = Vw[cand] - cam.center
             view /= np.linalg.norm(view, axis=1, keepdims=True)

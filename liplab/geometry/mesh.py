@@ -8,6 +8,9 @@ over triangles (and frames where it makes sense).
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -15,6 +18,7 @@ from liplab.errors import InputError
 
 __all__ = [
     "as_faces", "as_vertices", "check_mesh", "face_normals", "face_areas", "vertex_normals",
+    "vertex_incidence", "NormalsKernel", "normals_block",
     "edges", "edge_lengths", "mean_edge_length", "vertex_adjacency", "connected_components",
     "boundary_edges", "boundary_vertices", "boundary_loops", "isolated_vertices",
     "duplicate_vertices", "nonmanifold_edges",
@@ -88,14 +92,27 @@ def face_areas(V, F) -> np.ndarray:
     return 0.5 * np.linalg.norm(face_normals(V, F, unit=False), axis=-1)
 
 
-def vertex_normals(V, F) -> np.ndarray:
-    """Area-weighted unit vertex normals ``(..., n, 3)``; isolated vertices get a zero normal."""
+def vertex_normals(V, F, *, dtype=np.float64, workers: int = 1) -> np.ndarray:
+    """Area-weighted unit vertex normals ``(..., n, 3)`` of ``V`` ``(..., n, 3)`` (cm); isolated vertices (and
+    vertices whose face normals cancel exactly) get a zero normal.
+
+    ``dtype=np.float64`` (default): float64 arithmetic, every frame in one sparse product.
+    ``dtype=np.float32``: the fast path for long sequences (an export's thousands of frames), float32
+    arithmetic by :class:`NormalsKernel`, blocks of frames on ``workers`` threads (numpy and scipy release
+    the GIL). Its result does not depend on ``workers``: a frame's normals are computed by the same
+    operations in whichever block and thread it lands.
+    """
+    dtype = np.dtype(dtype)
+    if dtype == np.float32:
+        return _vertex_normals_f32(V, F, workers)
+    if dtype != np.float64:
+        raise InputError(f"vertex_normals: dtype must be float64 or float32, got {dtype}")
     V = np.asarray(V, dtype=np.float64)
     F = np.asarray(F)
     fn = face_normals(V, F, unit=False)  # length 2A: area weighting for free
     n = V.shape[-2]
     # Scatter with one sparse product (vertex x face incidence) instead of np.add.at: far faster.
-    inc = _incidence(F, n)
+    inc = vertex_incidence(F, n)
     if fn.ndim == 2:
         vn = inc @ fn
     else:
@@ -105,12 +122,129 @@ def vertex_normals(V, F) -> np.ndarray:
     return np.divide(vn, ln, out=np.zeros_like(vn), where=ln > 0)
 
 
-def _incidence(F: np.ndarray, n: int) -> sp.csr_matrix:
-    """Vertex-face incidence matrix ``(n, T)`` with ones."""
+def _vertex_normals_f32(V, F, workers: int) -> np.ndarray:
+    points = np.asarray(V, dtype=np.float32)
+    if points.ndim == 2:
+        return _vertex_normals_f32(points[None], F, workers)[0]
+    if points.ndim != 3 or points.shape[-1] != 3:
+        raise InputError(f"vertex_normals: vertices must have shape (n, 3) or (B, n, 3), got {points.shape}")
+    faces = np.asarray(F, dtype=np.int64)
+    B, n = points.shape[:2]
+    C = normals_block(len(faces))
+    kernel = NormalsKernel(faces, n, C)
+    out = np.empty((B, n, 3), np.float32)
+    ext = np.empty((B, 2, 3), np.float32)
+
+    def job(a):
+        kernel.run(points[a:a + C], out[a:a + C], ext[a:a + C])
+
+    if workers <= 1 or B <= C:
+        for a in range(0, B, C):
+            job(a)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(job, range(0, B, C)))
+    return out
+
+
+def vertex_incidence(F, n: int, dtype=np.float64) -> sp.csr_matrix:
+    """Vertex-face incidence matrix ``(n, T)``: 1 where vertex v is a corner of face t (2 if it is twice)."""
+    F = np.asarray(F)
     T = len(F)
-    rows = F.ravel()
-    cols = np.repeat(np.arange(T), 3)
-    return sp.csr_matrix((np.ones(3 * T), (rows, cols)), shape=(n, T))
+    return sp.csr_matrix((np.ones(3 * T, dtype), (F.reshape(-1), np.repeat(np.arange(T), 3))), shape=(n, T))
+
+
+def _csr_matvecs():
+    """scipy's in-place CSR x dense kernel (Y += A X), or None if this scipy lacks it."""
+    try:
+        from scipy.sparse._sparsetools import csr_matvecs
+    except ImportError:  # pragma: no cover - private scipy API; fall back to A @ X
+        return None
+    return csr_matvecs
+
+
+def normals_block(T: int) -> int:
+    """Frames per block of :class:`NormalsKernel` for ``T`` faces: ~320k triangle-frames keeps a block's work
+    arrays in the cache."""
+    return int(np.clip(320_000 // max(T, 1), 8, 128))
+
+
+class NormalsKernel:
+    """float32 vertex normals and extents of blocks of frames of one topology, without per-block allocations.
+
+    Layout (3, V, C) per block of C frames: per coordinate, gathering the triangle corners is a row
+    gather of C contiguous floats, the cross product runs on contiguous (T, C) arrays and the scatter to
+    the vertices is a sparse (V, T) @ (T, C) product written in place. Every work array lives in a
+    per-thread workspace: allocating them per block costs more in page faults than the arithmetic.
+    Every operation is per frame (column): a frame's result does not depend on the block it is in.
+    """
+
+    def __init__(self, faces: np.ndarray, V: int, block: int):
+        faces = np.asarray(faces, dtype=np.int64)
+        self.V, self.T, self.C = V, len(faces), block
+        self.cols = tuple(np.ascontiguousarray(faces[:, k]) for k in range(3))
+        self.A = vertex_incidence(faces, V, np.float32)
+        self._matvecs = _csr_matvecs()
+        self._local = threading.local()
+
+    def _ws(self) -> dict:
+        ws = getattr(self._local, "ws", None)
+        if ws is None:
+            V, T, C = self.V, self.T, self.C
+            ws = {"X": np.empty((3, V, C), np.float32), "g": np.empty((T, C), np.float32),
+                  "a": np.empty((3, T, C), np.float32), "b": np.empty((3, T, C), np.float32),
+                  "tmp": np.empty((T, C), np.float32), "n": np.empty((3, T, C), np.float32),
+                  "vn": np.empty((3, V, C), np.float32), "L": np.empty((V, C), np.float32),
+                  "Lt": np.empty((V, C), np.float32)}
+            self._local.ws = ws
+        return ws
+
+    def run(self, views, normals_out: np.ndarray | None, extent_out: np.ndarray) -> None:
+        """Frames ``views`` (n <= C arrays (V, 3)) -> ``extent_out`` (n, 2, 3) and ``normals_out`` (n, V, 3)."""
+        ws = self._ws()
+        n_frames = len(views)
+        X = ws["X"]
+        for c, v in enumerate(views):
+            X[:, :, c] = v.T
+        if n_frames < self.C:
+            X[:, :, n_frames:] = 0.0
+        Xv = X[:, :, :n_frames]
+        extent_out[:, 0, :] = Xv.min(axis=1).T
+        extent_out[:, 1, :] = Xv.max(axis=1).T
+        if normals_out is None:
+            return
+        g, a, b, tmp, n, vn = ws["g"], ws["a"], ws["b"], ws["tmp"], ws["n"], ws["vn"]
+        f0, f1, f2 = self.cols
+        for k in range(3):
+            np.take(X[k], f0, axis=0, out=g)
+            np.take(X[k], f1, axis=0, out=a[k])
+            a[k] -= g
+            np.take(X[k], f2, axis=0, out=b[k])
+            b[k] -= g
+        # face normals, |n| = twice the area, so their sum at a vertex is area-weighted
+        for k, (i, j) in enumerate(((1, 2), (2, 0), (0, 1))):
+            np.multiply(a[i], b[j], out=n[k])
+            np.multiply(a[j], b[i], out=tmp)
+            n[k] -= tmp
+        A = self.A
+        for k in range(3):
+            if self._matvecs is not None:
+                vn[k].fill(0.0)
+                self._matvecs(self.V, self.T, self.C, A.indptr, A.indices, A.data, n[k].reshape(-1),
+                              vn[k].reshape(-1))
+            else:  # pragma: no cover
+                vn[k] = A @ n[k]
+        L, Lt = ws["L"], ws["Lt"]
+        np.multiply(vn[0], vn[0], out=L)
+        for k in (1, 2):
+            np.multiply(vn[k], vn[k], out=Lt)
+            L += Lt
+        np.sqrt(L, out=L)
+        L[L == 0] = 1.0  # isolated vertices / fully degenerate rings keep a zero normal
+        np.divide(1.0, L, out=L)
+        for k in range(3):
+            vn[k] *= L
+            normals_out[:, :, k] = vn[k][:, :n_frames].T
 
 
 def _half_edges(F: np.ndarray) -> np.ndarray:
