@@ -20,6 +20,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdShade, UsdUtils
 from liplab.colour import srgb_to_linear
 from liplab.dataset import Dataset
 from liplab.dataset import export as ex
+from liplab.dataset import export_author, export_write
 from liplab.dataset.validate import usd_validation_errors
 from liplab.errors import InputError
 from liplab.geometry.mesh import normals_block, vertex_normals
@@ -450,7 +451,7 @@ def test_failed_export_leaves_nothing(built, out_dir, monkeypatch, name, kw):
         assert Path(tmp).exists() and Path(tmp).parent == out.parent
         raise InputError("simulated failure")
 
-    monkeypatch.setattr(ex, "_validate", boom)
+    monkeypatch.setattr(export_write, "_validate", boom)
     with pytest.raises(InputError, match="simulated"):
         ex.export_take(take, out_dir / name, what="truth", **kw)
     assert os.listdir(out_dir) == []
@@ -458,7 +459,7 @@ def test_failed_export_leaves_nothing(built, out_dir, monkeypatch, name, kw):
     monkeypatch.undo()
     ex.export_take(take, out_dir / name, what="truth", **kw)
     snapshot = {p: p.read_bytes() for p in out_dir.rglob("*") if p.is_file()}
-    monkeypatch.setattr(ex, "_validate", boom)
+    monkeypatch.setattr(export_write, "_validate", boom)
     with pytest.raises(InputError, match="simulated"):
         ex.export_take(take, out_dir / name, what="truth,base", overwrite=True, **kw)
     assert {p: p.read_bytes() for p in out_dir.rglob("*") if p.is_file()} == snapshot
@@ -468,7 +469,7 @@ def test_failed_export_leaves_nothing(built, out_dir, monkeypatch, name, kw):
     def interrupt(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ex, "_author_samples", interrupt)
+    monkeypatch.setattr(export_author, "_author_samples", interrupt)
     with pytest.raises(KeyboardInterrupt):
         ex.export_take(take, out_dir / name, overwrite=True, **kw)
     assert {p: p.read_bytes() for p in out_dir.rglob("*") if p.is_file()} == snapshot

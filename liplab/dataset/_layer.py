@@ -85,16 +85,28 @@ def open_stage(layer: Sdf.Layer) -> Usd.Stage:
     return Usd.Stage.Open(layer, Usd.Stage.LoadAll)
 
 
+def write_layer(layer: Sdf.Layer, path: str | Path, *, name: str | Path | None = None) -> Path:
+    """Write ``layer`` to ``path`` as it is (format from the suffix: .usda text, .usdc crate); USD's errors
+    become a one-line InputError naming ``name`` (default: ``path``).
+
+    Not atomic by itself: for a path nobody reads until it is renamed (the temporary file of
+    :func:`export_layer` or of a :class:`liplab.io_utils.UnitWriter`, a file in a staging folder).
+    """
+    path = Path(path)
+    try:
+        ok = layer.Export(str(path))
+    except Tf.ErrorException as err:
+        raise InputError(f"could not write {name or path}: {' '.join(str(err).split())[:200]}") from None
+    if not ok:
+        raise InputError(f"could not write {name or path}")
+    return path
+
+
 def export_layer(layer: Sdf.Layer, final: str | Path, *, overwrite: bool = True) -> Path:
     """Write ``layer`` to ``final`` atomically (format from the suffix: .usda text, .usdc crate)."""
     final = Path(final)
     with atomic_path(final, overwrite=overwrite) as tmp:
-        try:
-            ok = layer.Export(str(tmp))
-        except Tf.ErrorException as err:
-            raise InputError(f"could not write {final}: {' '.join(str(err).split())[:200]}") from None
-        if not ok:
-            raise InputError(f"could not write {final}")
+        write_layer(layer, tmp, name=final)
     return final
 
 

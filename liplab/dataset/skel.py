@@ -88,13 +88,18 @@ from pathlib import Path
 
 import numpy as np
 
+from liplab.dataset._layer import author_stage_metadata, open_stage, write_layer
+from liplab.dataset.export_author import CAMERAS, EXPORT_FORMAT, EXPORT_VERSION, ROOT, export_prim_name
+from liplab.dataset.export_select import read_series, select_meshes, take_label
+from liplab.dataset.export_write import (check_not_dataset, check_out, check_sidecars, os_error, stage_sidecars,
+                                         write_export)
 from liplab.errors import InputError
+from liplab.io_utils import UnitWriter
 
 RIG = "/Take/Rig"
 SKELETON = "/Take/Rig/Skeleton"
 ANIMATION = "/Take/Rig/Animation"
 RESIDUAL = "/Take/Residual"
-CAMERAS = "/Take/Cameras"
 JOINT = "Head"
 EXPORT_AS = "blendshapes"
 DEFAULT_CORRECTIVES = 8
@@ -365,9 +370,7 @@ def valid_shape_names(names: list[str]) -> list[str]:
 # ---------------------------------------------------------------------- reading the take
 def choose_model(take, model: str | None) -> str:
     """``Corrected/<model>`` to export: ``model``, or the take's only corrected model."""
-    from liplab.dataset.export import _take_label, select_meshes
-
-    label = _take_label(take)
+    label = take_label(take)
     corrected = [w for w in take.meshes() if w.startswith("Corrected/")]
     if not corrected:
         raise InputError(f"take {label} has no corrected mesh to export as blendshapes (run `liplab correct` first)")
@@ -445,9 +448,7 @@ def _check_topology(take, which, model, label) -> None:
 
 def _offsets(take, which: str) -> np.ndarray:
     """(F, V, 3) corrected-minus-base offsets of ``take`` in model space (pose removed)."""
-    from liplab.dataset.export import _take_label
-
-    P = _poses(take, _take_label(take), take.num_frames)
+    P = _poses(take, take_label(take), take.num_frames)
     return _canonical(take, which, P) - _canonical(take, "Coarse", P)
 
 
@@ -531,36 +532,27 @@ def export_blendshapes(take, out, *, model: str | None = None, correctives: int 
         overwrite: replace an existing output (and its residual folder).
         validate: ``pxr.UsdValidation`` before the file replaces ``out``; an error aborts.
     """
-    from liplab.dataset import export as ex
-
     t_start = time.perf_counter()
     out = Path(out).absolute()
-    ex._check_out(out, overwrite)
+    check_out(out, overwrite)
     bounds = parse_bounds(bounds)
     correctives = _check_correctives(correctives)
-    label = ex._take_label(take)
-    if out.resolve() == Path(take.path).resolve():
-        raise InputError(f"refusing to export take {label} onto its own file {out}")
-    if out.suffix == ".usdc" and (out.parent / "subject.usda").is_file():
-        raise InputError(f"refusing to write {out.name} into the subject folder {out.parent}: a .usdc there is "
-                         f"listed as a take of the dataset; export elsewhere")
+    label = take_label(take)
+    check_not_dataset(out, take, label)
     F = take.num_frames
     if F == 0:
         raise InputError(f"take {label} has no frames")
     which = choose_model(take, model)
     stem = out.stem
-    sidecars = [f"{stem}_residual"] if keep_residual else []
-    if out.suffix != ".usdz" and not overwrite:
-        for name in sidecars:
-            if (out.parent / name).exists():
-                raise InputError(f"{out.parent / name} already exists (use --overwrite to replace it)")
+    sidecar_kinds = ["residual"] if keep_residual else []  # the residual folder: a sidecar of the rig file
+    check_sidecars(out, sidecar_kinds, overwrite)
 
     # -------- data (read and checked before anything is written)
     fm = _face_model(take, label)
     alpha = _identity(take, fm, label)
     _check_topology(take, which, fm, label)
     poses = _poses(take, label, F)
-    series = ex._read_series(take, which, F, label)  # the exact corrected points, as the take stores them
+    series = read_series(take, which, F, label)  # the exact corrected points, as the take stores them
     R_world = series.points()
     if not np.isfinite(R_world).all():
         raise InputError(f"take {label}: {which} has NaN or Inf coordinates")
@@ -635,30 +627,21 @@ def export_blendshapes(take, out, *, model: str | None = None, correctives: int 
                t=t_j, q=q_j, sc=sc_j, J=J, world=world, residual=residual, s0=s0)
     result = RigResult(path=out, label=label, which=which, frames=F, fps=take.fps, start=take.start,
                        expression_shapes=E, correctives=K, corrective_source=src,
-                       corrective_takes=[ex._take_label(t) for t in sources], shape_names=names, bounds=bounds,
+                       corrective_takes=[take_label(t) for t in sources], shape_names=names, bounds=bounds,
                        residual_max_cm=residual.max(axis=1), residual_mean_cm=residual.mean(axis=1), cameras=cams,
                        solve_seconds=solve_seconds, solve_iterations=iters, solve_fallback=fallback)
 
-    from liplab.io_utils import UnitWriter
-
-    is_usdz = out.suffix == ".usdz"
     try:
         with UnitWriter(out, "export", overwrite=overwrite) as unit:
-            # the residual folder is a sidecar of the rig file: installed with it as one unit (UnitWriter)
-            if not keep_residual:
-                sidecars = {}
-            elif is_usdz:  # packaged: the folder keeps its plain name inside the archive
-                sidecars = {"residual": (unit.dir / "new" / f"{stem}_residual", f"{stem}_residual")}
-            else:  # beside the file: a name the file being replaced does not use
-                sidecars = {"residual": unit.sidecar(f"{stem}_residual")}
+            sidecars = stage_sidecars(unit, out, sidecar_kinds)
             layer = _build_stage(take, which, fm, rig, result, cam_objs, stem,
                                  f"./{sidecars['residual'][1]}/residual.usdc" if keep_residual else None)
             if keep_residual:
                 _write_residual_layer(take, which, fm, series, rig, result, sidecars["residual"][0])
-            files = ex._write(layer, out, unit, sidecars, is_usdz, validate, result)
+            files = write_export(layer, out, unit, sidecars, validate=validate, result=result)
             del layer
     except OSError as err:
-        raise ex._os_error(err, out) from None
+        raise os_error(err, out) from None
     result.files = files
     result.seconds = time.perf_counter() - t_start
     return result
@@ -668,22 +651,20 @@ def export_blendshapes(take, out, *, model: str | None = None, correctives: int 
 def _build_stage(take, which, fm, rig: _Rig, result: RigResult, cam_objs, stem, residual_sublayer=None):
     from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdSkel, Vt
 
-    from liplab.dataset import export as ex
-    from liplab.dataset._layer import author_stage_metadata
     from liplab.dataset.cameras import camera_to_usd
 
     F, start = result.frames, result.start
     times = [Usd.TimeCode(start + i) for i in range(F)]
     layer = Sdf.Layer.CreateAnonymous(f"{stem}.usdc")
-    stage = Usd.Stage.Open(layer, Usd.Stage.LoadAll)
-    root = UsdGeom.Xform.Define(stage, ex.ROOT).GetPrim()
+    stage = open_stage(layer)
+    root = UsdGeom.Xform.Define(stage, ROOT).GetPrim()
     Usd.ModelAPI(root).SetKind(Kind.Tokens.assembly)
     if take.subject is not None:
         root.CreateAttribute("liplab:dataset", Sdf.ValueTypeNames.String).Set(take.subject.dataset.root.name)
         root.CreateAttribute("liplab:subject", Sdf.ValueTypeNames.String).Set(take.subject.name)
     root.CreateAttribute("liplab:take", Sdf.ValueTypeNames.String).Set(take.name)
-    root.CreateAttribute("liplab:format", Sdf.ValueTypeNames.String).Set(ex.EXPORT_FORMAT)
-    root.CreateAttribute("liplab:version", Sdf.ValueTypeNames.Int).Set(ex.EXPORT_VERSION)
+    root.CreateAttribute("liplab:format", Sdf.ValueTypeNames.String).Set(EXPORT_FORMAT)
+    root.CreateAttribute("liplab:version", Sdf.ValueTypeNames.Int).Set(EXPORT_VERSION)
     root.CreateAttribute("liplab:exportAs", Sdf.ValueTypeNames.String).Set(EXPORT_AS)
     author_stage_metadata(stage, "Take", fps=take.fps, start=start, end=start + F - 1)
     rmax, rmean = result.residual_max_cm, result.residual_mean_cm
@@ -708,7 +689,7 @@ def _build_stage(take, which, fm, rig: _Rig, result: RigResult, cam_objs, stem, 
         anim.CreateBlendShapesAttr().Set(Vt.TokenArray(rig.names))
         UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
 
-        mesh_path = f"{RIG}/{ex.export_prim_name(which)}"
+        mesh_path = f"{RIG}/{export_prim_name(which)}"
         mesh = UsdGeom.Mesh.Define(stage, mesh_path)
         prim = mesh.GetPrim()
         faces = fm.faces.astype(np.int32)
@@ -780,16 +761,14 @@ def _write_residual_layer(take, which, fm, series, rig: _Rig, result: RigResult,
     """The point-cache layer: the exact corrected mesh and its distance to the rig, per frame."""
     from pxr import Sdf, Usd, UsdGeom, Vt
 
-    from liplab.dataset import export as ex
-    from liplab.dataset._layer import author_stage_metadata
 
     folder.mkdir()
     F, start = result.frames, result.start
     layer = Sdf.Layer.CreateAnonymous("residual.usdc")
-    stage = Usd.Stage.Open(layer, Usd.Stage.LoadAll)
+    stage = open_stage(layer)
     UsdGeom.Xform.Define(stage, RESIDUAL)
     author_stage_metadata(stage, "Take", fps=take.fps, start=start, end=start + F - 1)
-    path = f"{RESIDUAL}/{ex.export_prim_name(which)}_exact"
+    path = f"{RESIDUAL}/{export_prim_name(which)}_exact"
     mesh = UsdGeom.Mesh.Define(stage, path)
     faces = fm.faces.astype(np.int32)
     if True:
@@ -812,4 +791,4 @@ def _write_residual_layer(take, which, fm, series, rig: _Rig, result: RigResult,
             err.Set(Vt.FloatArray.FromNumpy(rig.residual[i]), tc)
     layer = stage.GetRootLayer()
     del stage
-    ex._export_layer(layer, folder / "residual.usdc")
+    write_layer(layer, folder / "residual.usdc")  # inside the staging folder: installed with the rig
