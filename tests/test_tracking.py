@@ -10,7 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from liplab.errors import InputError
-from liplab.tracking import FaceModel, TrackerSettings, fit_identity, lip_error, track
+from liplab.evaluation.metrics import lip_error
+from liplab.tracking import FaceModel, TrackerSettings, fit_identity, track
 from liplab.tracking.fit import _FrameSolver, _pnp, box_qp, prepare_landmarks, robust_loss, rotation_exp
 
 

@@ -169,7 +169,7 @@ def test_report_on_a_dataset_with_truth(tmp_path, cli, world):
     # 68 landmarks do not determine all 75 weights, nor the lip depth of the identity: a few mm remain
     assert row.mean_cm < 0.2
     # the table is the per-frame lip_error of what the tracker writes
-    from liplab.tracking.evaluate import lip_error
+    from liplab.evaluation.metrics import lip_error
 
     assert Dataset.open(root).subject("S1").take("t1").meshes() == ["GroundTruth"]   # report writes nothing
     assert cli("track", root)[0] == 0

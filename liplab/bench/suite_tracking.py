@@ -107,7 +107,7 @@ def reference_track(model, ident, cam, landmarks, settings, n_frames: int):
 def run(quick: bool) -> Section:
     from dataclasses import replace
 
-    from liplab.tracking.evaluate import lip_error
+    from liplab.evaluation.metrics import lip_error
     from liplab.tracking.fit import TrackerSettings, _FrameSolver, prepare_landmarks, track
 
     n_frames = 300 if quick else 1200

@@ -12,17 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-
-def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame rigid (R (F,3,3), t (F,3)) minimizing |R src + t - dst|² for (F, N, 3) arrays."""
-    cs, cd = src.mean(1, keepdims=True), dst.mean(1, keepdims=True)
-    H = np.einsum("fni,fnj->fij", src - cs, dst - cd)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.tile(np.eye(3), (len(src), 1, 1))
-    D[:, 2, 2] = np.sign(np.linalg.det(np.swapaxes(Vt, 1, 2) @ np.swapaxes(U, 1, 2)))
-    R = np.swapaxes(Vt, 1, 2) @ D @ np.swapaxes(U, 1, 2)
-    t = cd[:, 0] - np.einsum("fij,fj->fi", R, cs[:, 0])
-    return R, t
+from liplab.errors import InputError
+from liplab.geometry.rigid import kabsch
 
 
 def align(C: np.ndarray, H: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -37,7 +28,27 @@ def vertex_error(C: np.ndarray, H_hat: np.ndarray, mouth: np.ndarray) -> np.ndar
 
 
 def lip_error(C: np.ndarray, H_hat: np.ndarray, mouth: np.ndarray, lip: np.ndarray) -> np.ndarray:
-    """(F,) mean lip-region error (cm), metric (a)."""
+    """(F,) mean lip-region error (cm), metric (a): the paper's Table 1 "tracking error on the lip region".
+
+    Args:
+        C: (F, V, 3) meshes in the tracker topology (cm, any rigid frame), or (V, 3) for one frame.
+        H_hat: (F, V, 3) truth at the tracker vertices (cm), same shape as ``C``.
+        mouth: (V,) bool, vertices of the rigid alignment (C_f is Kabsch-aligned to Ĥ_f on them).
+        lip: (V,) bool, vertices the error is averaged over.
+    """
+    C = np.asarray(C, np.float64)
+    H_hat = np.asarray(H_hat, np.float64)
+    mouth = np.asarray(mouth, bool)
+    lip = np.asarray(lip, bool)
+    if C.ndim == 2:
+        C, H_hat = C[None], H_hat[None]
+    if C.shape != H_hat.shape or C.ndim != 3 or C.shape[2] != 3:
+        raise InputError(f"lip_error: C and H_hat must both be (F, V, 3), got {C.shape} and {H_hat.shape}")
+    V = C.shape[1]
+    if mouth.shape != (V,) or lip.shape != (V,):
+        raise InputError(f"lip_error: masks must be ({V},) bool, got {mouth.shape} and {lip.shape}")
+    if mouth.sum() < 3 or not lip.any():
+        raise InputError("lip_error: the mouth mask needs at least 3 vertices and the lip mask at least 1")
     return vertex_error(C, H_hat, mouth)[:, lip].mean(axis=1)
 
 

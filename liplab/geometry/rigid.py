@@ -1,8 +1,12 @@
-"""Rigid and similarity transforms: Umeyama alignment, application, 4x4 pose matrices.
+"""Rigid and similarity transforms: Umeyama alignment, batched Kabsch fits, application, 4x4 pose matrices.
 
 A transform is ``x -> s R x + t`` (``s`` scalar scale, ``R`` proper rotation ``(3, 3)``,
 ``t`` ``(3,)`` in cm). The matching 4x4 pose matrix is ``[[s R, t], [0, 1]]`` acting on
 column vectors, so ``world = M @ [x, 1]``. Poses can be batched: ``(B, 4, 4)``.
+
+Two fits: :func:`similarity_transform` (one weighted point set, optional scale, refuses degenerate
+input: registration) and :func:`kabsch` (many unweighted point sets at once, no Python loop: per-frame
+alignments of whole sequences). ``to_pose_matrix(1.0, *kabsch(src, dst))`` is the 4x4 form.
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ import numpy as np
 
 from liplab.errors import InputError
 
-__all__ = ["similarity_transform", "rigid_transform", "apply_transform", "to_pose_matrix",
+__all__ = ["similarity_transform", "rigid_transform", "kabsch", "apply_transform", "to_pose_matrix",
            "from_pose_matrix", "invert_pose", "apply_pose"]
 
 
@@ -58,6 +62,37 @@ def similarity_transform(src, dst, weights=None, *, scale: bool = True):
 def rigid_transform(src, dst, weights=None):
     """Least-squares rigid ``(R, t)`` with ``dst ≈ R src + t`` (Kabsch), ``R`` proper."""
     _, R, t = similarity_transform(src, dst, weights, scale=False)
+    return R, t
+
+
+def kabsch(src, dst) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid fits ``dst_f ≈ R_f src_f + t_f`` of F pairs of point sets at once (Kabsch).
+
+    ``src``, ``dst``: ``(F, k, 3)`` corresponding points (cm), or ``(k, 3)`` for one pair; ``k >= 3``.
+    Returns ``R`` ``(F, 3, 3)`` proper rotations and ``t`` ``(F, 3)`` cm (``(3, 3)``, ``(3,)`` for one
+    pair). One batched SVD of the cross-covariances, no loop over frames. Unweighted and unchecked for
+    degeneracy (collinear points give *a* proper rotation): use :func:`similarity_transform` for that.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.ndim == 2 and dst.ndim == 2:
+        R, t = kabsch(src[None], dst[None])
+        return R[0], t[0]
+    if src.ndim != 3 or src.shape[-1] != 3 or src.shape != dst.shape:
+        raise InputError(f"kabsch: src and dst must both be (F, k, 3) or (k, 3), got {src.shape} and {dst.shape}")
+    if src.shape[1] < 3:
+        raise InputError(f"kabsch: needs at least 3 corresponding points per set, got {src.shape[1]}")
+    if not (np.isfinite(src).all() and np.isfinite(dst).all()):
+        raise InputError("kabsch: points contain NaN or Inf")
+    # This exact sequence of operations is what the evaluation tables and the correction's training targets
+    # were computed with: keep it, or they change in the last bits.
+    cs, cd = src.mean(1, keepdims=True), dst.mean(1, keepdims=True)
+    H = np.einsum("fni,fnj->fij", src - cs, dst - cd)               # sum of (x - mx)(y - my)^T
+    U, _, Vt = np.linalg.svd(H)
+    D = np.tile(np.eye(3), (len(src), 1, 1))
+    D[:, 2, 2] = np.sign(np.linalg.det(np.swapaxes(Vt, 1, 2) @ np.swapaxes(U, 1, 2)))  # -1: reflection -> rotation
+    R = np.swapaxes(Vt, 1, 2) @ D @ np.swapaxes(U, 1, 2)
+    t = cd[:, 0] - np.einsum("fij,fj->fi", R, cs[:, 0])
     return R, t
 
 

@@ -6,16 +6,16 @@
 * :func:`track` -- per-frame rigid pose + expression weights in [0, 1] (Gauss-Newton, warm start)
 * :mod:`.landmarks` -- pluggable landmark sources (stored/synthetic, dlib)
 * :func:`track_dataset` -- identity per subject, every take tracked and written (``liplab track``)
-* :func:`lip_error`, :func:`report` -- error against the synthetic truth (evaluation only)
+* :func:`report` -- error against the synthetic truth (evaluation only;
+  :func:`liplab.evaluation.metrics.lip_error`)
 """
 
-from liplab.tracking.evaluate import lip_error
 from liplab.tracking.fit import Identity, Track, TrackerSettings, fit_identity, track
 from liplab.tracking.landmarks import DlibLandmarks, StoredLandmarks, get_source, register_source
 from liplab.tracking.model import FaceModel
 from liplab.tracking.report import evaluate_dataset, report
 from liplab.tracking.run import subject_identity, track_dataset, track_take, write_track
 
-__all__ = ["FaceModel", "Identity", "Track", "TrackerSettings", "fit_identity", "track", "lip_error", "report",
+__all__ = ["FaceModel", "Identity", "Track", "TrackerSettings", "fit_identity", "track", "report",
            "evaluate_dataset", "DlibLandmarks", "StoredLandmarks", "get_source", "register_source",
            "subject_identity", "track_dataset", "track_take", "write_track"]

@@ -11,7 +11,8 @@ import os
 import time
 
 from liplab.errors import InputError
-from liplab.tracking.evaluate import lip_error, load_correspondence, resample_truth
+from liplab.evaluation.metrics import lip_error
+from liplab.tracking.evaluate import load_correspondence, resample_truth
 
 __all__ = ["evaluate_dataset", "summarize", "report", "HARD", "EASY"]
 
