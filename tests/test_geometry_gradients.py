@@ -127,6 +127,14 @@ def test_rotation_exp_matches_scipy_all_angles():
     r = ax * ang[:, None]
     np.testing.assert_allclose(rotation_exp(r), Rotation.from_rotvec(r).as_matrix(), atol=2e-15 * 8)
     np.testing.assert_array_equal(rotation_exp(np.zeros(3)), np.eye(3))
+    # the tracker's Rodrigues arithmetic: the same map to within a few units in the last place
+    rod = rotation_exp(r, method="rodrigues")
+    np.testing.assert_allclose(rod, Rotation.from_rotvec(r).as_matrix(), atol=2e-15 * 8)
+    assert np.abs(rod - rotation_exp(r)).max() <= 2e-15
+    assert np.array_equal(rotation_exp(r[7], method="rodrigues"), rod[7]) and rod.shape == (4000, 3, 3)
+    np.testing.assert_array_equal(rotation_exp(np.zeros(3), method="rodrigues"), np.eye(3))
+    with pytest.raises(InputError, match="unknown method"):
+        rotation_exp(r, method="cayley")
 
 
 def test_reflections_give_proper_rotations_and_exact_products():

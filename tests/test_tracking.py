@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 from liplab.errors import InputError
 from liplab.evaluation.metrics import lip_error
 from liplab.tracking import FaceModel, TrackerSettings, fit_identity, track
-from liplab.tracking.fit import _FrameSolver, _pnp, box_qp, prepare_landmarks, robust_loss, rotation_exp
+from liplab.geometry.gradients import rotation_exp
+from liplab.tracking.fit import _FrameSolver, _pnp, box_qp, prepare_landmarks, robust_loss
 
 
 @pytest.fixture(scope="module")
@@ -111,8 +112,8 @@ def test_box_qp_matches_scipy_bounded_least_squares(n, seed):
 def test_rotation_exp_matches_scipy(v):
     from scipy.spatial.transform import Rotation
 
-    v = np.array(v)
-    np.testing.assert_allclose(rotation_exp(v), Rotation.from_rotvec(v).as_matrix(), atol=1e-12)
+    v = np.array(v)  # the tracker's steps use the Rodrigues arithmetic
+    np.testing.assert_allclose(rotation_exp(v, method="rodrigues"), Rotation.from_rotvec(v).as_matrix(), atol=1e-12)
 
 
 def test_robust_losses_are_quadratic_near_zero_and_weights_match_gradient():

@@ -32,7 +32,8 @@ def synthetic_sequence(n_frames: int, seed: int = 5):
 
     from liplab.camera import PinholeCamera
     from liplab.synth import tracker_model as tm
-    from liplab.tracking.fit import Identity, rotation_exp
+    from liplab.geometry.gradients import rotation_exp
+    from liplab.tracking.fit import Identity
     from liplab.tracking.model import FaceModel
 
     rng = np.random.default_rng(seed)
@@ -70,7 +71,8 @@ def reference_track(model, ident, cam, landmarks, settings, n_frames: int):
     """scipy least_squares per frame on the same energy; returns (weights, R, t, energies) for n_frames."""
     from scipy.optimize import least_squares
 
-    from liplab.tracking.fit import _FrameSolver, _pnp, prepare_landmarks, rotation_exp
+    from liplab.geometry.gradients import rotation_exp
+    from liplab.tracking.fit import _FrameSolver, _pnp, prepare_landmarks
 
     prep = prepare_landmarks(landmarks[:n_frames], cam, settings)
     fs = _FrameSolver(model, ident, settings)

@@ -367,8 +367,15 @@ def rotation_log(Q) -> np.ndarray:
     return np.ascontiguousarray(_log_soa(_to_soa(Q)).T).reshape(*lead, 3)
 
 
-def rotation_exp(r) -> np.ndarray:
-    """Rotation matrices ``(..., 3, 3)`` from rotation vectors ``(..., 3)`` (Rodrigues)."""
+def rotation_exp(r, *, method: str = "series") -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` from rotation vectors ``(..., 3)`` (axis x angle, radians).
+
+    ``method="series"`` (default): the half-angle form with a power series (:func:`_exp_soa`, the kernel
+    :func:`decode` uses): vectorized, no cancellation at any angle. ``method="rodrigues"``: the textbook
+    ``I + sin(th)/th K + (1 - cos th)/th^2 K^2`` (second-order Taylor below 1e-8 rad), one vector at a
+    time: the arithmetic the tracker's Gauss-Newton steps have always used, kept so that tracked poses
+    stay bitwise identical. The two agree to a few units in the last place (1e-15).
+    """
     r = np.asarray(r, dtype=np.float64)
     if r.shape[-1:] != (3,):
         raise InputError(f"rotation_exp: expected (..., 3) rotation vectors, got {r.shape}")
@@ -377,7 +384,23 @@ def rotation_exp(r) -> np.ndarray:
     lead = r.shape[:-1]
     if r.size == 0:
         return np.zeros((*lead, 3, 3))
-    return _from_soa(_exp_soa(np.ascontiguousarray(r.reshape(-1, 3).T)), lead)
+    if method == "series":
+        return _from_soa(_exp_soa(np.ascontiguousarray(r.reshape(-1, 3).T)), lead)
+    if method == "rodrigues":
+        if r.ndim == 1:
+            return _rodrigues(r)
+        return np.stack([_rodrigues(v) for v in r.reshape(-1, 3)]).reshape(*lead, 3, 3)
+    raise InputError(f"rotation_exp: unknown method {method!r}: use series or rodrigues")
+
+
+def _rodrigues(theta: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of one rotation vector (3,): Rodrigues' formula, exactly these operations (see
+    :func:`rotation_exp`; Python-float ``th ** 2`` is not always numpy's ``th * th`` in the last bit)."""
+    th = float(np.sqrt(theta @ theta))
+    Kx = np.array([[0.0, -theta[2], theta[1]], [theta[2], 0.0, -theta[0]], [-theta[1], theta[0], 0.0]])
+    if th < 1e-8:
+        return np.eye(3) + Kx + 0.5 * Kx @ Kx
+    return np.eye(3) + (np.sin(th) / th) * Kx + ((1 - np.cos(th)) / th ** 2) * (Kx @ Kx)
 
 
 def encode(G) -> np.ndarray:

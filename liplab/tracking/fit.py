@@ -33,10 +33,11 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from liplab.errors import InputError, SolveError
+from liplab.geometry.gradients import rotation_exp
 from liplab.tracking.model import N_LANDMARKS, FaceModel
 
-__all__ = ["TrackerSettings", "Identity", "Track", "box_qp", "fit_identity", "track", "prepare_landmarks",
-           "robust_loss", "rotation_exp", "pose_world"]
+__all__ = ["TrackerSettings", "Identity", "Track", "box_qp", "damped_gauss_newton", "fit_identity", "track",
+           "prepare_landmarks", "robust_loss", "pose_world"]
 
 JAW = np.arange(0, 17)
 MOUTH = np.arange(48, 68)
@@ -107,15 +108,6 @@ class Track:
 
 
 # ---------------------------------------------------------------------- small numerics
-def rotation_exp(theta: np.ndarray) -> np.ndarray:
-    """Rotation matrix of the rotation vector ``theta`` (3,) (Rodrigues, stable near 0)."""
-    th = float(np.sqrt(theta @ theta))
-    Kx = np.array([[0.0, -theta[2], theta[1]], [theta[2], 0.0, -theta[0]], [-theta[1], theta[0], 0.0]])
-    if th < 1e-8:
-        return np.eye(3) + Kx + 0.5 * Kx @ Kx
-    return np.eye(3) + (np.sin(th) / th) * Kx + ((1 - np.cos(th)) / th ** 2) * (Kx @ Kx)
-
-
 def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Solve A x = b for symmetric positive definite A (LAPACK posv: half the overhead of np.linalg.solve)."""
     from scipy.linalg import lapack
@@ -165,6 +157,44 @@ def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray, *, max_
             break
         x, Hx, fx = xn, Hxn, fn
     return x
+
+
+def damped_gauss_newton(state, E: float, linearize, propose, *, iterations: int, tries: int, damped: int,
+                        stop: float, qp_iter: int = 60):
+    """The box-constrained, Levenberg-damped Gauss-Newton loop of both tracker fits (per frame, identity).
+
+    Per iteration: ``linearize(state) -> (H, g, lo, hi)``, the Gauss-Newton normal matrix and gradient at
+    ``state`` and the box of the step (``lo <= d <= hi``); the step ``d`` minimizes ``½ dᵀ H_μ d + gᵀ d`` in
+    the box (:func:`box_qp`), with ``H_μ`` = H with the diagonal of its first ``damped`` unknowns scaled by
+    ``1 + μ`` (plus 1e-9). ``propose(state, d) -> (new state, its energy)``, or ``(None, None)`` when the step
+    leaves the model's domain (the face behind the camera). A step is accepted if the energy does not rise
+    (1e-12 relative slack); otherwise μ grows tenfold (at least to 1e-3) and the step is retried, up to
+    ``tries`` times, after which the loop ends. After an accepted step μ shrinks to 0.3 μ (at least 1e-6);
+    the loop ends after ``iterations`` steps or a step that lowers the energy by at most ``stop`` x E.
+    Returns ``(state, E)``.
+    """
+    mu = 1e-4
+    for _ in range(iterations):
+        H, g, lo, hi = linearize(state)
+        accepted = False
+        for _try in range(tries):
+            Hd = H.copy()
+            Hd[np.diag_indices(damped)] *= 1.0 + mu
+            Hd[np.diag_indices(damped)] += 1e-9
+            d = box_qp(Hd, g, lo, hi, max_iter=qp_iter)
+            new, E_new = propose(state, d)
+            if new is not None and E_new <= E * (1 + 1e-12):
+                accepted = True
+                break
+            mu = max(mu * 10.0, 1e-3)
+        if not accepted:
+            break
+        small = E - E_new <= stop * E
+        state, E = new, E_new
+        mu = max(mu * 0.3, 1e-6)
+        if small:
+            break
+    return state, E
 
 
 def _skew_cross(Q: np.ndarray, J: np.ndarray) -> np.ndarray:
@@ -261,13 +291,14 @@ class _FrameSolver:
         if r is None:
             raise SolveError("landmark fit: the face is behind the camera")
         E = self.energy(r, w, w_prev, lam_t)
-        mu = 1e-4
         n = 6 + nb
         lo = np.full(n, -np.inf)
         hi = np.full(n, np.inf)
         reg = np.zeros(n)
         reg[6:] = lam_p + lam_t
-        for _ in range(n_iter):
+
+        def linearize(state):
+            R, t, w, r, Q, P = state
             iz = 1.0 / P[:, 2]
             Dn = np.zeros((len(P), 2, 3))
             Dn[:, 0, 0] = iz
@@ -288,29 +319,21 @@ class _FrameSolver:
             H[np.diag_indices(n)] += reg
             lo[6:] = -w
             hi[6:] = 1.0 - w
-            accepted = False
-            for _try in range(6):
-                Hd = H.copy()
-                Hd[np.diag_indices(6)] *= 1.0 + mu
-                Hd[np.diag_indices(6)] += 1e-9
-                d = box_qp(Hd, g, lo, hi)
-                R_new = rotation_exp(d[:3]) @ R
-                t_new = t + d[3:6]
-                w_new = np.clip(w + d[6:], 0.0, 1.0)
-                r_new, Q_new, P_new = self.residual(R_new, t_new, w_new, obs, conf, K2, c2)
-                if r_new is not None:
-                    E_new = self.energy(r_new, w_new, w_prev, lam_t)
-                    if E_new <= E * (1 + 1e-12):
-                        accepted = True
-                        break
-                mu = max(mu * 10.0, 1e-3)
-            if not accepted:
-                break
-            small = E - E_new <= 1e-9 * E
-            R, t, w, r, Q, P, E = R_new, t_new, w_new, r_new, Q_new, P_new, E_new
-            mu = max(mu * 0.3, 1e-6)
-            if small:
-                break
+            return H, g, lo, hi
+
+        def propose(state, d):
+            R, t, w = state[:3]
+            R_new = rotation_exp(d[:3], method="rodrigues") @ R
+            t_new = t + d[3:6]
+            w_new = np.clip(w + d[6:], 0.0, 1.0)
+            r_new, Q_new, P_new = self.residual(R_new, t_new, w_new, obs, conf, K2, c2)
+            if r_new is None:
+                return None, None
+            return (R_new, t_new, w_new, r_new, Q_new, P_new), self.energy(r_new, w_new, w_prev, lam_t)
+
+        # Levenberg damping on the pose only: the weights have their priors
+        (R, t, w, r, Q, P), E = damped_gauss_newton((R, t, w, r, Q, P), E, linearize, propose, iterations=n_iter,
+                                                    tries=6, damped=6, stop=1e-9)
         residual = _landmark_residual(r, conf, self.settings)
         return R, t, w, E, residual
 
@@ -443,10 +466,11 @@ def _fit_identity(model: FaceModel, frames, st: TrackerSettings, what: str) -> I
     if res is None:
         raise SolveError(f"{what}: initial pose puts the face behind the camera")
     E = energy(res, alpha, logs, W)
-    mu = 1e-4
     lo = np.full(nvar, -np.inf)
     hi = np.full(nvar, np.inf)
-    for _ in range(st.identity_iterations):
+
+    def linearize(state):
+        alpha, logs, R, t, W, res = state
         s = np.exp(logs)
         J = np.zeros((n * 2 * L, nvar))
         rr = np.zeros(n * 2 * L)
@@ -481,33 +505,26 @@ def _fit_identity(model: FaceModel, frames, st: TrackerSettings, what: str) -> I
             g[c0:c0 + nb] += st.weight_prior * W[i]
             lo[c0:c0 + nb] = -W[i]
             hi[c0:c0 + nb] = 1.0 - W[i]
-        accepted = False
-        for _try in range(8):
-            Hd = H.copy()
-            Hd[np.diag_indices(nvar)] *= 1.0 + mu
-            Hd[np.diag_indices(nvar)] += 1e-9
-            d = box_qp(Hd, g, lo, hi, max_iter=100)
-            a_new, ls_new = alpha + d[:K], logs + d[K]
-            R_new, t_new, W_new = [], [], []
-            for i in range(n):
-                c0 = K + 1 + i * nf
-                R_new.append(rotation_exp(d[c0:c0 + 3]) @ R[i])
-                t_new.append(t[i] + d[c0 + 3:c0 + 6])
-                W_new.append(np.clip(W[i] + d[c0 + 6:c0 + nf], 0, 1))
-            res_new = residuals(a_new, ls_new, R_new, t_new, W_new)
-            if res_new is not None:
-                E_new = energy(res_new, a_new, ls_new, W_new)
-                if E_new <= E * (1 + 1e-12):
-                    accepted = True
-                    break
-            mu = max(mu * 10, 1e-3)
-        if not accepted:
-            break
-        small = E - E_new <= 1e-10 * E
-        alpha, logs, R, t, W, res, E = a_new, ls_new, R_new, t_new, W_new, res_new, E_new
-        mu = max(mu * 0.3, 1e-6)
-        if small:
-            break
+        return H, g, lo, hi
+
+    def propose(state, d):
+        alpha, logs, R, t, W, _ = state
+        a_new, ls_new = alpha + d[:K], logs + d[K]
+        R_new, t_new, W_new = [], [], []
+        for i in range(n):
+            c0 = K + 1 + i * nf
+            R_new.append(rotation_exp(d[c0:c0 + 3], method="rodrigues") @ R[i])
+            t_new.append(t[i] + d[c0 + 3:c0 + 6])
+            W_new.append(np.clip(W[i] + d[c0 + 6:c0 + nf], 0, 1))
+        res_new = residuals(a_new, ls_new, R_new, t_new, W_new)
+        if res_new is None:
+            return None, None
+        return (a_new, ls_new, R_new, t_new, W_new, res_new), energy(res_new, a_new, ls_new, W_new)
+
+    # damping on every unknown (identity, scale and all frames' poses and weights)
+    (alpha, logs, R, t, W, res), E = damped_gauss_newton((alpha, logs, R, t, W, res), E, linearize, propose,
+                                                         iterations=st.identity_iterations, tries=8, damped=nvar,
+                                                         stop=1e-10, qp_iter=100)
     residual = float(np.median([_landmark_residual(r, p.conf[0], st) for (r, _, _), p in zip(res, prepared)]))
     s = float(np.exp(logs))
     cam_poses = np.stack([_similarity(s, R[i], t[i]) for i in range(n)])
