@@ -10,7 +10,9 @@ Meshes are selected by a ``which`` string (see :data:`MESH_PATHS`). Frames are
 0-based everywhere in the API; frame i is USD time code ``take.start + i``.
 """
 
+from liplab.dataset.dataset import Dataset
+from liplab.dataset.meshio import natural_key
+from liplab.dataset.subject import Subject
 from liplab.dataset.take import ASSET_KINDS, MESH_PATHS, Take, mesh_path
-from liplab.dataset.usd import Dataset, Subject, natural_key
 
 __all__ = ["ASSET_KINDS", "MESH_PATHS", "Dataset", "Subject", "Take", "mesh_path", "natural_key"]

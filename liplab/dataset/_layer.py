@@ -125,3 +125,37 @@ def author_stage_metadata(stage: Usd.Stage, default_prim: str, *, fps: float | N
         stage.SetStartTimeCode(float(start))
     if end is not None:
         stage.SetEndTimeCode(float(end))
+
+
+class CachedLayer:
+    """A layer file read fresh whenever it changed on disk (keyed on inode, size and mtime), saved atomically
+    (:func:`export_layer`): the dataset and subject layers."""
+
+    def __init__(self, path: Path, what: str):
+        self.path = path
+        self.what = what
+        self._layer = None
+        self._key = None
+
+    def _stat_key(self):
+        st = self.path.stat()
+        return (st.st_ino, st.st_size, st.st_mtime_ns)
+
+    def get(self) -> Sdf.Layer:
+        key = self._stat_key() if self.path.exists() else None
+        if self._layer is None or key != self._key:
+            self._layer = open_layer(self.path, self.what)
+            self._key = key
+        return self._layer
+
+    def save(self, layer: Sdf.Layer) -> None:
+        try:
+            export_layer(layer, self.path, overwrite=True)
+        except BaseException:
+            self._layer = None
+            raise
+        self._layer = layer
+        self._key = self._stat_key()
+
+    def invalidate(self) -> None:
+        self._layer = None

@@ -45,7 +45,7 @@ def check_out(out: Path, overwrite: bool) -> None:
 
 def check_not_dataset(out: Path, take, label: str) -> None:
     """InputError if writing ``out`` would destroy ``take``'s file or a layer of a liplab dataset."""
-    from liplab.dataset.usd import dataset_file
+    from liplab.dataset.dataset import dataset_file
 
     if out.resolve() == Path(take.path).resolve():
         raise InputError(f"refusing to export take {label} onto its own file {out}")

@@ -22,7 +22,6 @@ is complete.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 from pathlib import Path
 from typing import Iterable
@@ -33,6 +32,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 from liplab.dataset import _vt
 from liplab.dataset._layer import (author_stage_metadata, check_identifier, export_layer, open_layer,
                                    open_stage, path_lock)
+from liplab.dataset._values import check_faces, read_static, resolve_asset, write_static, write_uv
 from liplab.errors import InputError
 from liplab.io_utils import file_identity, is_inside
 
@@ -58,15 +58,6 @@ def mesh_path(which: str) -> Sdf.Path:
         check_identifier(model, "model name")
         return Sdf.Path(f"/Take/Tracker/Corrected/{model}")
     raise InputError(f"unknown mesh {which!r}: use GroundTruth, Coarse or Corrected/<model>")
-
-
-def resolve_asset(path_str: str, relative_to: Path, root: Path) -> Path:
-    """Absolute path of an asset path authored relative to ``relative_to``; InputError outside ``root``."""
-    p = Path(path_str)
-    full = (p if p.is_absolute() else Path(relative_to) / p).resolve()
-    if not is_inside(full, root):
-        raise InputError(f"asset path {path_str!r} escapes the dataset root {root}")
-    return full
 
 
 @contextlib.contextmanager
@@ -108,6 +99,12 @@ def _attr_name(name: str) -> str:
 class Take:
     """A take file, opened for reading and editing. Create with :meth:`Subject.create_take`, open with
     :meth:`Subject.take` or :meth:`Take.open`."""
+
+    #: ``(path) -> (subject or None, dataset root)`` of a take file opened by path alone. The dataset module
+    #: (:func:`liplab.dataset.dataset.find_take_context`) installs its lookup here: it sits above this module
+    #: (it opens subjects, which open takes), so this module does not import it. The default: outside any
+    #: dataset, confined to the take's own folder.
+    find_context = staticmethod(lambda path: (None, Path(path).absolute().parent))
 
     def __init__(self, path: Path, layer: Sdf.Layer, *, subject=None, root: Path | None = None,
                  new: bool = False, overwrite: bool = False, disk: tuple | None = None):
@@ -162,7 +159,7 @@ class Take:
         if prim is None:
             raise InputError(f"{path} is not a liplab take (no /Take prim)")
         if subject is None and root is None:
-            subject, root = _find_context(path)
+            subject, root = cls.find_context(path)
         return cls(path, layer, subject=subject, root=root, disk=disk)
 
     def save(self) -> Path:
@@ -309,7 +306,7 @@ class Take:
         mesh.CreateFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
         mesh.CreateFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(faces.reshape(-1)))
         if uv is not None:
-            _write_uv(mesh, uv, V, len(faces), f"take {self.name}: {which}")
+            write_uv(mesh, uv, V, len(faces), f"take {self.name}: {which}")
         pts_attr = mesh.CreatePointsAttr()
         ext_attr = mesh.CreateExtentAttr()
         extent = frame_extents(pts)
@@ -563,49 +560,6 @@ def frame_extents(pts: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.stack([lo, hi], axis=1), dtype=np.float32)
 
 
-def check_faces(faces, V: int, what: str, *, manifold: bool = False) -> np.ndarray:
-    """(T, 3) int32 faces, checked against ``V`` vertices (and with ``manifold``, that they are proper,
-    distinct triangles with no edge shared by more than two: imported capture data must be)."""
-    faces = np.asarray(faces)
-    if faces.ndim != 2 or faces.shape[1] != 3 or faces.shape[0] == 0:
-        raise InputError(f"{what}: faces must have shape (T, 3) (triangles), got {faces.shape}")
-    if not np.issubdtype(faces.dtype, np.integer):
-        if not (np.issubdtype(faces.dtype, np.floating) and np.all(faces == np.round(faces))):
-            raise InputError(f"{what}: faces must be integer vertex indices")
-    if faces.min() < 0 or faces.max() >= V:
-        raise InputError(f"{what}: face indices must be in 0..{V - 1}, got {faces.min()}..{faces.max()}")
-    faces = np.ascontiguousarray(faces, dtype=np.int32)
-    if manifold:
-        problem = topology_problem(faces)
-        if problem:
-            raise InputError(f"{what}: {problem}")
-    return faces
-
-
-def topology_problem(faces: np.ndarray) -> str | None:
-    """Why (T, 3) triangles are not a usable mesh, or None: a triangle repeating a vertex, the same
-    triangle twice, or an edge shared by more than two triangles (non-manifold). The gradient-domain
-    correction and Poisson reconstruction need a manifold mesh of proper triangles."""
-    faces = np.asarray(faces, dtype=np.int64)
-    rep = np.flatnonzero((faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 0] == faces[:, 2]))
-    if rep.size:
-        t = int(rep[0])
-        return (f"{rep.size} degenerate triangle(s) repeat a vertex (first: triangle {t}, "
-                f"vertices {faces[t].tolist()})")
-    key = np.sort(faces, axis=1)
-    _, first, count = np.unique(key, axis=0, return_index=True, return_counts=True)
-    if (count > 1).any():
-        t = int(first[count > 1][0])
-        return f"{int((count > 1).sum())} triangle(s) appear more than once (first: vertices {faces[t].tolist()})"
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    uniq, count = np.unique(edges, axis=0, return_counts=True)
-    if (count > 2).any():
-        e = uniq[count > 2][0]
-        return (f"{int((count > 2).sum())} non-manifold edge(s) shared by more than two triangles "
-                f"(first: vertices {int(e[0])}-{int(e[1])}, {int(count[count > 2][0])} triangles)")
-    return None
-
-
 def zero_area_triangles(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Indices of the triangles of (V, 3) ``points`` with (numerically) zero area: coincident or
     collinear corners, relative to the mesh's size."""
@@ -655,91 +609,6 @@ def pose_problem(poses) -> str | None:
     return None
 
 
-def _write_uv(mesh: UsdGeom.Mesh, uv, V: int, T: int, what: str) -> None:
-    uv = np.asarray(uv, dtype=np.float32)
-    if uv.shape == (V, 2):
-        interp = UsdGeom.Tokens.vertex
-    elif uv.shape in ((T, 3, 2), (3 * T, 2)):
-        interp = UsdGeom.Tokens.faceVarying
-        uv = uv.reshape(-1, 2)
-    else:
-        raise InputError(f"{what}: uv must be (V, 2) or (T, 3, 2), got {uv.shape}")
-    if not np.isfinite(uv).all():
-        raise InputError(f"{what}: uv has NaN or Inf values")
-    pv = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, interp)
-    pv.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(uv)))
-
-
-def write_static(usd_prim: Usd.Prim, aname: str, value, what: str) -> None:
-    """Author a static value: str, bool, int, float, dict/list (as JSON), numpy array or scalar."""
-    if usd_prim.HasProperty(aname):
-        usd_prim.RemoveProperty(aname)
-    if isinstance(value, (np.ndarray, np.generic)):
-        arr = np.asarray(value)
-        if np.issubdtype(arr.dtype, np.str_):
-            attr = usd_prim.CreateAttribute(aname, Sdf.ValueTypeNames.StringArray)
-            attr.Set(Vt.StringArray([str(s) for s in arr.reshape(-1)]))
-            attr.SetCustomDataByKey(_vt.SHAPE_KEY, json.dumps(list(arr.shape)))
-            return
-        type_name, vt_cls, store = _vt.storage_for(arr.dtype, what)
-        attr = usd_prim.CreateAttribute(aname, type_name)
-        attr.Set(_vt.to_vt(arr, vt_cls, store))
-        _vt.tag(attr, arr.dtype, arr.shape)
-    elif isinstance(value, str):
-        usd_prim.CreateAttribute(aname, Sdf.ValueTypeNames.String).Set(value)
-    elif isinstance(value, bool):
-        usd_prim.CreateAttribute(aname, Sdf.ValueTypeNames.Bool).Set(value)
-    elif isinstance(value, int):
-        usd_prim.CreateAttribute(aname, Sdf.ValueTypeNames.Int64).Set(value)
-    elif isinstance(value, float):
-        usd_prim.CreateAttribute(aname, Sdf.ValueTypeNames.Double).Set(value)
-    elif isinstance(value, (dict, list, tuple)):
-        try:
-            text = json.dumps(value, sort_keys=True)
-        except (TypeError, ValueError) as err:
-            raise InputError(f"{what}: value is not JSON-serializable ({err})") from None
-        attr = usd_prim.CreateAttribute(aname, Sdf.ValueTypeNames.String)
-        attr.Set(text)
-        attr.SetCustomDataByKey(_vt.JSON_KEY, True)
-    else:
-        raise InputError(f"{what}: cannot store a value of type {type(value).__name__}")
-
-
-def read_static(attr: Usd.Attribute):
-    value = attr.Get()
-    if attr.GetCustomDataByKey(_vt.JSON_KEY):
-        return json.loads(value)
-    dtype, shape = _vt.read_tag(attr)
-    tn = attr.GetTypeName()
-    if tn == Sdf.ValueTypeNames.StringArray:
-        arr = np.array([str(s) for s in value])
-        return arr.reshape(shape) if shape is not None else [str(s) for s in value]
-    if dtype is not None:
-        return _vt.from_vt(value, dtype, shape)
-    if isinstance(value, (str, bool, int, float)):
-        return value
-    try:
-        return np.asarray(value)
-    except Exception:  # noqa: BLE001 - foreign types come back as USD values
-        return value
-
-
 def _check_kind(kind: str) -> None:
     if kind not in ASSET_KINDS:
         raise InputError(f"unknown asset kind {kind!r}: use one of {', '.join(ASSET_KINDS)}")
-
-
-def _find_context(path: Path):
-    """(subject, root) of a take file found inside a liplab dataset, else (None, its folder)."""
-    from liplab.dataset.usd import Dataset
-
-    folder = path.absolute().parent
-    for cand in (folder.parent, folder):
-        if (cand / "dataset.usda").is_file():
-            try:
-                ds = Dataset.open(cand)
-            except InputError:
-                break
-            subj = ds.subject(folder.name) if folder.name in ds.subjects() else None
-            return subj, ds.root
-    return None, folder

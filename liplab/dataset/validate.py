@@ -222,7 +222,7 @@ def _check_topology(where, which: str, V: int, counts, idx, report: Report) -> b
     if V and (np.min(idx) < 0 or np.max(idx) >= V):
         report.error(where, f"{which}: face indices {np.min(idx)}..{np.max(idx)} outside 0..{V - 1}")
         return False
-    from liplab.dataset.take import topology_problem
+    from liplab.dataset._values import topology_problem
 
     problem = topology_problem(np.asarray(idx).reshape(-1, 3))
     if problem:
@@ -375,7 +375,7 @@ def _check_assets(path: Path, take, cam: str, kind: str, size, report: Report) -
 
 
 def _resolve(take, s: str) -> Path:
-    from liplab.dataset.take import resolve_asset
+    from liplab.dataset._values import resolve_asset
 
     return resolve_asset(s, take.path.parent, take.root)
 
