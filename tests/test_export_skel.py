@@ -130,7 +130,7 @@ def exported(rigged, tmp_path_factory):
 
 
 def test_rig_structure(rigged, exported):
-    from liplab.tracking.model import FaceModel
+    from liplab.face_model import FaceModel
 
     res, stage = exported
     take = take_of(rigged)
@@ -438,7 +438,7 @@ def test_bad_input(rigged, tmp_path, cli):
 
 def test_bad_take_data(rigged, tmp_path, monkeypatch):
     """A tracker model that does not match the tracked take, a take without tracker pose, no identity."""
-    from liplab.tracking.model import FaceModel
+    from liplab.face_model import FaceModel
 
     take = take_of(rigged)
     fm = FaceModel.for_dataset(rigged)

@@ -34,7 +34,7 @@ def synthetic_sequence(n_frames: int, seed: int = 5):
     from liplab.synth import tracker_model as tm
     from liplab.geometry.gradients import rotation_exp
     from liplab.tracking.fit import Identity
-    from liplab.tracking.model import FaceModel
+    from liplab.face_model import FaceModel
 
     rng = np.random.default_rng(seed)
     built = tm.build_tracker_model()

@@ -412,7 +412,7 @@ def _canonical(take, which: str, poses: np.ndarray) -> np.ndarray:
 
 
 def _face_model(take, label):
-    from liplab.tracking.model import FaceModel
+    from liplab.face_model import FaceModel
 
     if take.subject is None:
         raise InputError(f"take {label} is not inside a liplab dataset: the blendshape rig needs the dataset's "

@@ -33,8 +33,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from liplab.errors import InputError, SolveError
+from liplab.face_model import N_LANDMARKS, FaceModel
 from liplab.geometry.gradients import rotation_exp
-from liplab.tracking.model import N_LANDMARKS, FaceModel
 
 __all__ = ["TrackerSettings", "Identity", "Track", "box_qp", "damped_gauss_newton", "fit_identity", "track",
            "prepare_landmarks", "robust_loss", "pose_world"]

@@ -21,7 +21,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from liplab.errors import InputError
-from liplab.tracking.model import N_LANDMARKS
+from liplab.face_model import N_LANDMARKS
 
 __all__ = ["LandmarkSource", "StoredLandmarks", "DlibLandmarks", "get_source", "register_source", "source_names",
            "dlib_available"]

@@ -41,7 +41,7 @@ def evaluate_dataset(root: str | os.PathLike, *, model=None, settings=None, kind
     from liplab.dataset import Dataset
     from liplab.tracking.fit import TrackerSettings
     from liplab.tracking.landmarks import StoredLandmarks
-    from liplab.tracking.model import FaceModel
+    from liplab.face_model import FaceModel
     from liplab.tracking.run import subject_identity, track_take
 
     ds = Dataset.open(root)

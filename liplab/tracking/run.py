@@ -29,9 +29,9 @@ import numpy as np
 
 from liplab.dataset.select import select_names
 from liplab.errors import InputError
+from liplab.face_model import FaceModel
 from liplab.tracking.fit import Identity, Track, TrackerSettings, fit_identity, track
 from liplab.tracking.landmarks import LandmarkSource, get_source
-from liplab.tracking.model import FaceModel
 
 __all__ = ["REFERENCE_TAKE", "subject_identity", "track_take", "write_track", "track_dataset", "TakeResult",
            "TrackSummary", "identity_task", "track_take_task"]
