@@ -150,7 +150,7 @@ def test_train_correct_cli_and_model_file(tracked, tmp_path, cli):
 
     tk = Dataset.open(tracked).subject("S5").take("test_01")
     assert "Corrected/ms" in tk.meshes()
-    ood = tk.read_frame_data("Corrected/ms", "ood")
+    ood = tk.read_frame_data("Tracker/Corrected/ms", "ood")
     assert ood.shape == (tk.num_frames,) and np.isfinite(ood).all()
     code, _, err = cli("correct", f"{tracked}/S5/test_01", "--model", model_path)
     assert code == 2 and "--overwrite" in err

@@ -80,7 +80,7 @@ def outputs_of(root: Path) -> dict:
             out[f"{s}/{t}/maps"] = np.stack([read_exr(p)[0]["outer"] for p in tk.assets("mono", "contours")])
             if "Corrected/m" in tk.meshes():
                 out[f"{s}/{t}/corrected"] = tk.read_mesh("Corrected/m")
-                out[f"{s}/{t}/ood"] = tk.read_frame_data("Corrected/m", "ood")
+                out[f"{s}/{t}/ood"] = tk.read_frame_data("Tracker/Corrected/m", "ood")
     return out
 
 

@@ -85,7 +85,7 @@ def snapshot(root: Path) -> dict:
             out[f"{s}/{t}/maps"] = np.stack([np.stack([m["inner"], m["outer"]]) for m in maps])
             if f"Corrected/{MODEL_NAME}" in tk.meshes():
                 out[f"{s}/{t}/corrected"] = tk.read_mesh(f"Corrected/{MODEL_NAME}")
-                out[f"{s}/{t}/ood"] = tk.read_frame_data(f"Corrected/{MODEL_NAME}", "ood")
+                out[f"{s}/{t}/ood"] = tk.read_frame_data(f"Tracker/Corrected/{MODEL_NAME}", "ood")
     return out
 
 

@@ -19,12 +19,13 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from liplab.evaluation.contour_baseline import run_baseline
     from liplab.log import log
+    from liplab.stages import Selection, run_baseline
 
-    for r in run_baseline(args.dataset, subjects=args.subjects, takes=args.takes, overwrite=args.overwrite):
-        if "skipped" in r:
-            log(f"{r['subject']}/{r['take']}: skipped ({r['skipped']})")
+    report = run_baseline(args.dataset, Selection.of(args.subjects, args.takes), overwrite=args.overwrite)
+    for r in report.rows:
+        if r.status == "skipped":
+            log(f"{r.subject}/{r.take}: skipped ({r.detail})")
         else:
-            log(f"{r['subject']}/{r['take']}: fitted {r['frames']} frames; wrote {r['path']}")
+            log(f"{r.subject}/{r.take}: fitted {r.frames} frames; wrote {r.detail}")
     return 0

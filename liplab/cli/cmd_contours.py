@@ -67,38 +67,34 @@ def add_arguments(p):
     e.add_argument("--report", type=Path, default=None, help="also write the table (Markdown) and a CSV beside it")
 
 
-def _csv(text):
-    return [s.strip() for s in text.split(",") if s.strip()] if text else None
-
-
 def run(args) -> int:
     from liplab.errors import InputError
 
     if args.action == "train":
-        from liplab.contours.run import train_dataset
+        from liplab.stages import Selection, run_contours_train
 
         if args.max_iter is not None and args.max_iter < 1:
             raise InputError("--max-iter must be >= 1")
-        s = train_dataset(args.dataset, args.out, labels_per_condition=args.labels_per_condition,
-                          backend=args.backend, camera=args.camera, subjects=_csv(args.subjects),
-                          overwrite=args.overwrite, max_iter=args.max_iter, seed=args.seed)
-        conds = ", ".join(f"{c} ({len(e['frames'])} frames)" for c, e in s.conditions.items())
-        print(f"{args.dataset}: trained inner+outer contour detectors for {len(s.conditions)} condition(s): "
+        report = run_contours_train(args.dataset, Selection.of(args.subjects), overwrite=args.overwrite, out=args.out,
+                                    labels_per_condition=args.labels_per_condition, backend=args.backend,
+                                    camera=args.camera, max_iter=args.max_iter, seed=args.seed)
+        conds = ", ".join(f"{c} ({len(e['frames'])} frames)" for c, e in report.info["conditions"].items())
+        print(f"{args.dataset}: trained inner+outer contour detectors for {len(report.rows)} condition(s): "
               f"{conds} -> {args.out}")
         return 0
     if args.action == "detect":
-        from liplab.contours.run import detect_dataset
+        from liplab.stages import Selection, executor_of, run_contours_detect
 
-        s = detect_dataset(args.dataset, args.models, subjects=args.subjects, takes=args.takes, camera=args.camera,
-                           overwrite=args.overwrite, condition=args.condition, workers=args.workers,
-                           scheduler=args.scheduler)
-        if not s.takes:
+        report = run_contours_detect(args.dataset, Selection.of(args.subjects, args.takes), executor=executor_of(args),
+                                     overwrite=args.overwrite, models=args.models, camera=args.camera,
+                                     condition=args.condition)
+        if not report.rows:
             print(f"{args.dataset}: no take with camera {args.camera}")
             return 0
-        ms = 1000 * s.seconds / max(s.frames, 1)
-        failed = sum(t[4] for t in s.takes)
+        ms = 1000 * sum(r.seconds for r in report.rows) / max(report.frames, 1)
+        failed = report.info["no_landmarks"]
         extra = f"; {failed} frame(s) without landmarks got empty maps" if failed else ""
-        print(f"{args.dataset}: wrote {s.frames} contour maps for {len(s.takes)} take(s) ({ms:.0f} ms/frame "
+        print(f"{args.dataset}: wrote {report.frames} contour maps for {len(report.rows)} take(s) ({ms:.0f} ms/frame "
               f"incl. I/O){extra}")
         return 0
     from liplab.contours.run import evaluate_dataset, rows_markdown

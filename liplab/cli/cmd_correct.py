@@ -44,18 +44,13 @@ def _check_poses(args) -> None:
 
 
 def run(args) -> int:
-    from liplab.correction import correct
     from liplab.log import log
+    from liplab.stages import Selection, executor_of, run_correct
 
     _check_poses(args)
-
-    executor = None
-    if args.workers is not None or args.scheduler is not None:
-        from liplab.parallel import Executor
-
-        executor = Executor(args.workers, args.scheduler)
-    for r in correct(args.target, model_path=args.model, subjects=args.subjects, takes=args.takes, name=args.name,
-                     overwrite=args.overwrite, executor=executor):
+    report = run_correct(args.target, Selection.of(args.subjects, args.takes), executor=executor_of(args),
+                         overwrite=args.overwrite, model_path=args.model, name=args.name)
+    for r in report.info["results"]:
         log(f"{r['subject']}/{r['take']}: corrected {r['corrected']}/{r['frames']} frames "
             f"(mean OOD score {r['ood_mean']:.2f}); wrote {r['path']}")
     return 0

@@ -18,15 +18,12 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from liplab.correction import correspond_subject, load_face_model
-    from liplab.dataset.select import select_takes
     from liplab.log import log
+    from liplab.stages import Selection, run_correspond
 
-    ds, pairs = select_takes(args.dataset, subjects=args.subjects, takes="reference")
-    model = load_face_model(ds.root)
-    for sub, _ in pairs:
-        info = correspond_subject(sub, model, overwrite=args.overwrite)
-        log(f"{sub.name}: registered {len(model.neutral)} tracker vertices on the HQ reference "
+    report = run_correspond(args.dataset, Selection.of(args.subjects), overwrite=args.overwrite)
+    for name, info in report.info["subjects"].items():
+        log(f"{name}: registered {report.info['vertices']} tracker vertices on the HQ reference "
             f"(landmark error {info['landmark_error_cm']:.3f} cm, mean surface distance {info['distance_cm']:.3f} cm, "
-            f"{info['dense_constraints']} dense constraints); wrote {sub.dir / 'subject.usda'}")
+            f"{info['dense_constraints']} dense constraints; landmarks {info['landmarks']})")
     return 0

@@ -5,8 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 NAME = "evaluate"
-HELP = "run an evaluation protocol (table1, table2, table3, affine_vs_rbf, hyperparameters, outdoor)"
-DESCRIPTION = """Run an evaluation protocol from evaluation/<name>.toml (or a path to your own TOML)
+HELP = "run an evaluation protocol (table1, table2, table3, affine_vs_rbf, hyperparameters, outdoor, ladder, ...)"
+DESCRIPTION = """Run an evaluation protocol shipped with liplab (evaluation/<name>.toml; `all`: every one) or
+your own TOML
 on a dataset: trains the regressors it needs (cached under DATASET/models/), corrects the
 test takes, and writes reports/<name>.md and reports/<name>.csv (plus per-frame errors in
 reports/<name>_frames.csv). Use `all` to run every protocol."""
@@ -23,18 +24,11 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from liplab.dataset import Dataset
-    from liplab.evaluation.experiments import Experiment
-    from liplab.evaluation.protocols import PROTOCOL_DIR, run as run_protocol
+    from liplab.stages import executor_of, run_evaluate
 
-    from liplab.parallel import Executor
-
-    ds = Dataset.open(args.dataset)
-    executor = Executor(args.workers, args.scheduler)
-    names = sorted(p.stem for p in PROTOCOL_DIR.glob("*.toml")) if args.protocol == "all" else [args.protocol]
-    with executor:       # one cluster for every protocol (in-process by default: nothing started)
-        exp = Experiment(ds, force=args.retrain, executor=executor if executor.distributed else None)
-        for n in names:
-            path = run_protocol(n, ds, reports=args.reports, exp=exp)
-            print(path)
+    with executor_of(args) as executor:      # one cluster for every protocol (in-process by default)
+        report = run_evaluate(args.dataset, executor=executor, protocols=[args.protocol], reports=args.reports,
+                              retrain=args.retrain)
+    for row in report.rows:
+        print(row.detail)
     return 0

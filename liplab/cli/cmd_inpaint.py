@@ -16,10 +16,6 @@ inpainted assets are only replaced with --overwrite. The quality against a synth
 hidden clean frames is part of the front-end report (liplab.inpaint.report)."""
 
 
-def _csv(text):
-    return [s for s in text.split(",") if s] if text else None
-
-
 def add_arguments(p):
     p.add_argument("dataset", type=Path, help="dataset folder (holding dataset.usda)")
     p.add_argument("--subjects", default=None, help="comma-separated subjects (default: all)")
@@ -32,19 +28,17 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from liplab.inpaint import inpaint_dataset
+    from liplab.stages import Selection, executor_of, run_inpaint
 
-    from liplab.parallel import Executor
-
-    summary = inpaint_dataset(args.dataset, subjects=_csv(args.subjects), takes=_csv(args.takes),
-                              overwrite=args.overwrite, camera=args.camera,
-                              executor=Executor(args.workers, args.scheduler))
-    skipped = f"; skipped {len(summary.skipped)} takes that are not tattooed" if summary.skipped else ""
-    if not summary.takes:
+    report = run_inpaint(args.dataset, Selection.of(args.subjects, args.takes), executor=executor_of(args),
+                         overwrite=args.overwrite, camera=args.camera)
+    skipped = f"; skipped {len(report.skipped)} takes that are not tattooed" if report.skipped else ""
+    if not report.written:
         print(f"{args.dataset}: no tattooed takes to inpaint{skipped}")
         return 0
-    subjects = sorted({s for s, *_ in summary.takes})
-    ms = 1000 * summary.seconds / max(summary.frames, 1)
-    print(f"{args.dataset}: inpainted {summary.frames} frames of {len(summary.takes)} takes "
-          f"({', '.join(subjects)}) in {summary.seconds:.1f} s ({ms:.0f} ms/frame){skipped}")
+    subjects = sorted({r.subject for r in report.written})
+    secs = report.info["seconds_inpainting"]
+    ms = 1000 * secs / max(report.frames, 1)
+    print(f"{args.dataset}: inpainted {report.frames} frames of {len(report.written)} takes "
+          f"({', '.join(subjects)}) in {secs:.1f} s ({ms:.0f} ms/frame){skipped}")
     return 0

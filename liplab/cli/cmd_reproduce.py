@@ -32,7 +32,7 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from liplab.evaluation.reproduce import reproduce
+    from liplab.pipeline import reproduce
 
     reports = args.reports or (Path("reports") if args.profile == "default" and args.dataset is None
                                else Path("reports") / (args.profile if args.dataset is None else args.dataset.name))

@@ -30,12 +30,11 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from liplab.parallel import Executor
-    from liplab.synth.generate import generate
+    from liplab.stages import Selection, executor_of, run_synth
 
-    subjects = [s for s in args.subjects.split(",") if s] if args.subjects else None
-    prov = generate(args.recipe, args.out, profile=args.profile, overwrite=args.overwrite, subjects=subjects,
-                    executor=Executor(args.workers, args.scheduler))
+    report = run_synth(args.out, Selection.of(args.subjects), executor=executor_of(args), overwrite=args.overwrite,
+                       recipe=args.recipe, profile=args.profile)
+    prov = report.info["provenance"]
     secs = ", ".join(f"{k} {v:.1f} s" for k, v in prov["seconds"].items())
     print(f"{args.out}: {prov['frames']} frames of {len(prov['subjects'])} subjects in {prov['seconds_total']:.1f} s "
           f"({secs})")

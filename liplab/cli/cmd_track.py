@@ -50,16 +50,11 @@ def add_arguments(p):
     add_parallel(p)
 
 
-def _split(text):
-    return [s.strip() for s in text.split(",") if s.strip()] if text else None
-
-
 def run(args) -> int:
     import sys
 
     from liplab.errors import InputError
     from liplab.log import log
-    from liplab.tracking.run import track_dataset
 
     from liplab.tracking.fit import TrackerSettings
 
@@ -70,23 +65,17 @@ def run(args) -> int:
         if not args.robust_scale > 0:
             raise InputError("--robust-scale must be a positive number")
         settings.robust_scale = float(args.robust_scale)
-    executor = None
-    if args.workers is not None or args.scheduler is not None:
-        from liplab.parallel import Executor
+    from liplab.stages import Selection, executor_of, run_track
 
-        executor = Executor(args.workers, args.scheduler)
-    summary = track_dataset(args.dataset, subjects=_split(args.subjects), takes=_split(args.takes),
-                            overwrite=args.overwrite, landmarks=args.landmarks, camera=args.camera,
-                            model=args.model, settings=settings, identity_frames=args.identity_frames,
-                            executor=executor)
-    for line in summary.lines:
+    report = run_track(args.dataset, Selection.of(args.subjects, args.takes), executor=executor_of(args),
+                       overwrite=args.overwrite, landmarks=args.landmarks, camera=args.camera, model=args.model,
+                       settings=settings, identity_frames=args.identity_frames)
+    for line in report.info["lines"]:
         log(line)
-    frames = sum(r.frames for r in summary.results)
-    untracked = sum(r.untracked for r in summary.results)
-    print(f"{args.dataset}: tracked {len(summary.results)} take(s), {frames} frames "
-          f"({untracked} untracked) with landmarks from {args.landmarks}")
-    if summary.failed:
-        for f in summary.failed:
-            print(f"liplab: error: {f}", file=sys.stderr)
+    print(f"{args.dataset}: tracked {len(report.written)} take(s), {report.frames} frames "
+          f"({report.info['untracked']} untracked) with landmarks from {args.landmarks}")
+    if report.failed:
+        for r in report.failed:
+            print(f"liplab: error: {r.detail}", file=sys.stderr)
         return 2
     return 0

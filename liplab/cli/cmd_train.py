@@ -35,15 +35,15 @@ def add_arguments(p):
 
 
 def run(args) -> int:
-    from liplab.correction import train
     from liplab.log import log
-    from liplab.parallel import Executor
+    from liplab.stages import Selection, executor_of, run_train
 
-    with Executor(args.workers, args.scheduler) as executor:      # one cluster for every stride's sweep
-        _, info = train(args.dataset, subjects=args.subjects, takes=args.takes, regressor=args.regressor,
-                        feature_set=args.features, rotation_compensation=args.rotation_compensation,
-                        sigma=args.sigma, lam=args.lam, prototype_stride=args.prototype_stride, out=args.out,
-                        overwrite=args.overwrite, executor=executor)
+    with executor_of(args) as executor:      # one cluster for every stride's sweep
+        report = run_train(args.dataset, Selection.of(args.subjects, args.takes), executor=executor,
+                           overwrite=args.overwrite, out=args.out, regressor=args.regressor, feature_set=args.features,
+                           rotation_compensation=args.rotation_compensation, sigma=args.sigma, lam=args.lam,
+                           prototype_stride=args.prototype_stride)
+    info = report.info
     params = ", ".join(f"{k} = {v:g}" for k, v in info["params"].items())
     log(f"trained {args.regressor} on {info['frames']} frames of {info['takes']} takes, {info['features']} features "
         f"({params}); wrote {args.out}")

@@ -952,11 +952,12 @@ def _write(layer, out: Path, unit, sidecars: dict, is_usdz, validate, result) ->
 
 
 def old_sidecars(out: Path) -> list[str]:
-    """Sidecar folders an earlier export to ``out`` may have written: ``<stem>_plate`` / ``<stem>_clips``,
+    """Sidecar folders an earlier export to ``out`` may have written: ``<stem>_plate`` / ``<stem>_clips`` /
+    ``<stem>_residual`` (``--as blendshapes --keep-residual``),
     or ``-2``, ``-3``... versions of them (a re-export writes beside the old set, see UnitWriter)."""
     import re
 
-    pat = re.compile(rf"^{re.escape(out.stem)}_(plate|clips)(-\d+)?$")
+    pat = re.compile(rf"^{re.escape(out.stem)}_(plate|clips|residual)(-\d+)?$")
     return sorted(p.name for p in out.parent.iterdir() if pat.match(p.name) and p.is_dir())
 
 

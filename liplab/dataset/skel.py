@@ -549,11 +549,6 @@ def export_blendshapes(take, out, *, model: str | None = None, correctives: int 
         raise InputError(f"take {label} has no frames")
     which = choose_model(take, model)
     stem = out.stem
-    sidecars = [f"{stem}_residual"] if keep_residual else []
-    if out.suffix != ".usdz" and not overwrite:
-        for name in sidecars:
-            if (out.parent / name).exists():
-                raise InputError(f"{out.parent / name} already exists (use --overwrite to replace it)")
 
     # -------- data (read and checked before anything is written)
     fm = _face_model(take, label)
@@ -639,25 +634,22 @@ def export_blendshapes(take, out, *, model: str | None = None, correctives: int 
                        residual_max_cm=residual.max(axis=1), residual_mean_cm=residual.mean(axis=1), cameras=cams,
                        solve_seconds=solve_seconds, solve_iterations=iters, solve_fallback=fallback)
 
-    staging = None
+    from liplab.io_utils import UnitWriter
+
     try:
-        try:
-            staging = ex._Staging(out.parent, stem)
+        with UnitWriter(out, "export", overwrite=overwrite) as unit:
+            side = {}
+            if keep_residual:   # packaged inside a .usdz under its plain name; beside a file, a fresh name
+                side["residual"] = ((unit.dir / "new" / f"{stem}_residual", f"{stem}_residual")
+                                    if out.suffix == ".usdz" else unit.sidecar(f"{stem}_residual"))
             layer = _build_stage(take, which, fm, rig, result, cam_objs, stem,
-                                 f"./{stem}_residual/residual.usdc" if keep_residual else None)
+                                 f"./{side['residual'][1]}/residual.usdc" if keep_residual else None)
             if keep_residual:
-                _write_residual_layer(take, which, fm, series, rig, result, staging.dir / f"{stem}_residual")
-            files = ex._write(layer, out, staging, sidecars, out.suffix == ".usdz", overwrite, validate, result)
+                _write_residual_layer(take, which, fm, series, rig, result, side["residual"][0])
+            files = ex._write(layer, out, unit, side, out.suffix == ".usdz", validate, result)
             del layer
-        except OSError as err:
-            raise ex._os_error(err, out) from None
-    except BaseException:
-        if staging is not None:
-            staging.rollback()
-        raise
-    finally:
-        if staging is not None:
-            staging.cleanup()
+    except OSError as err:
+        raise ex._os_error(err, out) from None
     result.files = files
     result.seconds = time.perf_counter() - t_start
     return result

@@ -26,7 +26,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import lsq_linear
 
-from liplab.correction import (SubjectContext, _apply, _invert_similarity, canonical_tracker, canonical_truth,
+from liplab.geometry.poses import apply_pose, invert_pose
+from liplab.correction import (SubjectContext, canonical_tracker, canonical_truth,
                                face_mask, read_contour_maps)
 from liplab.errors import InputError
 from liplab.features import contour_samples, search_contours
@@ -60,7 +61,7 @@ def personal_blendshapes(ctx: SubjectContext, train_takes: list, *, k: int = N_L
     H = np.concatenate([canonical_truth(t, ctx) for t in train_takes])
     mouth = m.mouth_vertices
     # the HQ reference in model space (through the registration), as the expression's origin
-    ref = _apply(_invert_similarity(ctx.model_to_world), ctx.H_ref_hat[None])[0]
+    ref = apply_pose(invert_pose(ctx.model_to_world), ctx.H_ref_hat[None])[0]
     X = (H[:, mouth] - ref[mouth]).reshape(len(H), -1)
     idx = farthest_point_selection(X, k)
     fmask = face_mask(m)
@@ -143,7 +144,7 @@ class ContourBaseline:
         w_base = take.read_frame_data("Tracker/Coarse", "weights").astype(np.float64)
         lms = take.read_frame_data("Capture/Cameras/mono", "landmarks").astype(np.float64)
         inner, outer = read_contour_maps(take)
-        out = _apply(poses, C)
+        out = apply_pose(poses, C)
         prev = None
         for f in progress(range(len(C)), desc=f"contour baseline {take.name}", total=len(C)):
             if not tracked[f] or not np.isfinite(lms[f]).all():

@@ -83,7 +83,7 @@ def code_key(*modules: str) -> str:
     return h.hexdigest()[:16]
 
 
-MODEL_CODE = ("features.py", "regress.py", "correction.py", "geometry", "modelio.py")
+MODEL_CODE = ("features.py", "regress.py", "correction", "geometry", "modelio.py")
 
 
 def dataset_key(ds) -> str:
@@ -154,7 +154,7 @@ class Experiment:
 
     # ---------------------------------------------------------------- models
     def get_model(self, spec: ModelSpec):
-        from liplab.correction import CorrectionModel
+        from liplab.correction import CorrectionModel, LayerSearchCV
         from liplab.modelio import load_model
 
         if spec.name in self._models:
@@ -171,11 +171,13 @@ class Experiment:
             except InputError:
                 pass
         data = [d for s in spec.subjects for d in self.train_data(s, spec.feature_set, spec.rotation_compensation)]
-        cm = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation)
-        cm.fit(data, self.model, self._extractor(spec.feature_set, spec.rotation_compensation), executor=self.executor)
+        est = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation)
+        search = LayerSearchCV(est).fit(data, self.model, self._extractor(spec.feature_set, spec.rotation_compensation),
+                                        executor=self.executor)
+        cm = search.best_estimator_
         cm.save(path, overwrite=True, extra_meta={"cache_key": key, "spec": asdict(spec), "dataset": str(self.ds.root)})
-        if cm.cv_ is not None:
-            cm.cv_.to_csv(self.models_dir / f"{spec.name}_cv.csv", index=False)
+        if search.cv_results_ is not None:
+            search.cv_results_.to_csv(self.models_dir / f"{spec.name}_cv.csv", index=False)
         log(f"trained {spec.name} on {cm.n_train_} frames ({', '.join(f'{k} = {v:g}' for k, v in cm.params_.items())})"
             f"; wrote {path}")
         self._models[spec.name] = cm
@@ -197,29 +199,18 @@ class Experiment:
         return self._recs[key]
 
     def corrected(self, spec: ModelSpec, subject: str, take: str, *, write: bool = False) -> np.ndarray:
-        """Corrected world meshes (F, V, 3) of a test take (untracked frames keep the tracker's mesh)."""
-        from liplab.correction import _apply, canonical_tracker
+        """Corrected world meshes (F, V, 3) of a test take (untracked frames keep the tracker's mesh);
+        ``write``: also store them in the take, as `liplab correct` does."""
+        from liplab.correction import canonical_tracker, corrected_meshes, write_corrected
 
         cm = self.get_model(spec)
         td = self.test_data(subject, take, spec.feature_set, spec.rotation_compensation)
         tk = self.ds.subject(subject).take(take)
         C, poses, _ = canonical_tracker(tk)
-        ctx = self.contexts[subject]
-        out = C.copy()
-        idx = np.flatnonzero(td.valid)
-        if idx.size:
-            out[idx] = self.reconstructor(ctx, cm.face_mask_).reconstruct(C[idx], cm.predict_layer(td.X[idx]))
-        V = _apply(poses, out)
+        rec = self.reconstructor(self.contexts[subject], cm.face_mask_)
+        V, ood = corrected_meshes(C, poses, td.X, td.valid, cm, rec, label=f"correct {subject}/{take}")
         if write:
-            which = f"Corrected/{spec.name}"
-            tk.write_mesh(which, V.astype(np.float32), self.model.faces, overwrite=True)
-            ood = np.full(len(V), -1.0)
-            if idx.size:
-                ood[idx] = cm.ood_score(td.X[idx])
-            tk.write_frame_data(which, "ood", ood.astype(np.float32))
-            tk.write_frame_data(which, "corrected", td.valid.astype(np.uint8))
-            tk.write_attribute(which, "model", spec.name)
-            tk.save()
+            write_corrected(tk, spec.name, V, ood, td.valid, self.model.faces, spec.name)
         return V
 
 

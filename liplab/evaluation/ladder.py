@@ -75,10 +75,9 @@ def _layer(take, ctx, model):
 
 
 def _fit(data, model, fx, executor):
-    from liplab.correction import CorrectionModel
+    from liplab.correction import CorrectionModel, LayerSearchCV
 
-    cm = CorrectionModel("rbf", fx.feature_set)
-    return cm.fit(data, model, fx, executor=executor)
+    return LayerSearchCV(CorrectionModel("rbf", fx.feature_set)).fit(data, model, fx, executor=executor)
 
 
 def registration_table(ds, exp) -> pd.DataFrame:
@@ -104,7 +103,8 @@ def registration_table(ds, exp) -> pd.DataFrame:
 
 
 def run_ladder(proto, ds, exp):
-    from liplab.correction import canonical_tracker, _apply
+    from liplab.correction import canonical_tracker
+    from liplab.geometry.poses import apply_pose
     from liplab.evaluation.experiments import frame_errors, standard_specs, test_takes, train_subjects
     from liplab.evaluation.protocols import _check_subjects, _md_table, metrics_note, ordering_checks, summary_table
 
@@ -162,17 +162,17 @@ def run_ladder(proto, ds, exp):
             out = C.copy()
             if idx.size:
                 out[idx] = rec.reconstruct(C[idx], np.asarray(layers, np.float64).reshape(len(idx), -1, 9))
-            return _apply(poses, out)
+            return apply_pose(poses, out)
 
         X_or = _controls(ds, s, tname)[idx]
         meshes = {"base": tk.read_mesh("Coarse").astype(np.float64),
                   "target_true": mesh(_layer(tk, true_ctx[s], model)[idx]),
                   "target_est": mesh(td.Y[idx]),
                   "constant": mesh(np.broadcast_to(mean_layer, (idx.size, mean_layer.size))),
-                  "oracle_features": mesh(m_oracle.reg_.predict(X_or))}
+                  "oracle_features": mesh(m_oracle.best_estimator_.reg_.predict(X_or))}
         if want_true:
-            meshes["oracle_features_true_targets"] = mesh(m_oracle_t.reg_.predict(X_or))
-            meshes["ours_true_targets"] = mesh(m_ours_t.reg_.predict(td.X[idx]))
+            meshes["oracle_features_true_targets"] = mesh(m_oracle_t.best_estimator_.reg_.predict(X_or))
+            meshes["ours_true_targets"] = mesh(m_ours_t.best_estimator_.reg_.predict(td.X[idx]))
         meshes["ours"] = exp.corrected(specs["ms"], s, tname)
         frames.append(frame_errors(exp, s, tname, meshes, surface=True))
     err = pd.concat(frames, ignore_index=True)
@@ -186,10 +186,14 @@ def run_ladder(proto, ds, exp):
            for metric in ("true", "surface", "registration")}
     checks = ordering_checks(err, [("ours", "<", "base"), ("ours", "<", "constant"), ("oracle_features", "<", "ours"),
                                    ("target_est", "<", "base"), ("ours_true_targets", "<", "ours")])
-    cv = pd.DataFrame([{"network": name, **{k: v for k, v in m.params_.items()},
-                        "cv_rms": round(float(np.sqrt(m.cv_["val_error"].min())), 5) if m.cv_ is not None else np.nan}
-                       for name, m in (("ours", ms), ("oracle_features", m_oracle), ("ours_true_targets", m_ours_t),
-                                       ("oracle_features_true_targets", m_oracle_t)) if m is not None])
+    def cv_row(name, params, table):
+        best = np.nan if table is None or not len(table) else round(float(np.sqrt(table["val_error"].min())), 5)
+        return {"network": name, **params, "cv_rms": best}
+
+    cv = pd.DataFrame([cv_row("ours", ms.params_, exp.cv_table(specs["ms"]))]
+                      + [cv_row(name, m.best_params_, m.cv_results_)
+                         for name, m in (("oracle_features", m_oracle), ("ours_true_targets", m_ours_t),
+                                         ("oracle_features_true_targets", m_oracle_t)) if m is not None])
     md = [metrics_note(exp), "",
           "## The ladder (all test frames of " + ", ".join(subjects) + "; MS training set)", "",
           _md_table(t[["method", "rung", "frames", "mean_cm", "ci95_lo_cm", "ci95_hi_cm", "vs_base_pct",

@@ -25,7 +25,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-PROTOCOL_DIR = Path(__file__).resolve().parents[2] / "evaluation"
+def protocol_names() -> list[str]:
+    """The protocols liplab ships (``liplab evaluate all`` runs them in this order)."""
+    from liplab.resources import protocol_names as names
+
+    return names()
 KNOWN_KEYS = {"protocol", "title", "description", "test_subjects", "test_takes", "regressor", "features", "methods",
               "paper", "paper_note", "sigmas", "lambdas", "outdoor_subjects", "unseen_subjects", "feature_sets",
               "regressors"}
@@ -34,12 +38,13 @@ METHOD_LABELS = {"base": "Base (tracker)", "contour": "Contour (model-based)", "
 
 
 def load_protocol(name_or_path: str) -> dict:
+    from liplab.resources import protocol_dir
+
     p = Path(name_or_path)
     if not p.suffix:
-        p = PROTOCOL_DIR / f"{name_or_path}.toml"
+        p = protocol_dir() / f"{name_or_path}.toml"
     if not p.is_file():
-        avail = ", ".join(sorted(x.stem for x in PROTOCOL_DIR.glob("*.toml")))
-        raise InputError(f"protocol {name_or_path} not found; available: {avail}")
+        raise InputError(f"protocol {name_or_path} not found; available: {', '.join(protocol_names())}")
     try:
         proto = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as err:

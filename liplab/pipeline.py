@@ -1,15 +1,23 @@
 """The main job (`liplab reproduce`, `make reproduce`): dataset → front end → correction → every report.
 
-Stages run the same library calls as the CLI commands a user would type. Each finished stage
-leaves a marker ``<dataset>/.liplab-stages/<stage>.json`` holding a content key: the hash of the
-stage's parameters, of the source code it runs, and of the keys of the stages it depends on.
-A rerun skips stages whose key is unchanged (an interrupted run resumes), and reruns a stage and
-everything after it when its code, its parameters or an upstream result changed, so results of
-different seeds or code versions are never mixed.
+It is one walk through the stage functions of :mod:`liplab.stages`, with one shared executor (the
+Dask cluster of ``--workers N`` stays warm from stage to stage) — no command line is built and no
+CLI is called::
+
+    synth → inpaint → contours (train + detect) → track → correspond → baseline → protocols → figures
+
+Each finished stage leaves a marker ``<marker dir>/<stage>.json`` holding its content key: the hash
+of the stage's options, of the **source of every liplab module the stage imports** (its import
+closure, function-local imports included — so a renderer change reruns inpainting, which imports
+the renderer), and of the keys of the stages it depends on. A rerun skips the stages whose key is
+unchanged (an interrupted run resumes) and reruns a stage and everything after it when its code, its
+options or an upstream result changed.
 """
 
 from __future__ import annotations
 
+import ast
+import functools
 import hashlib
 import json
 import platform
@@ -19,15 +27,81 @@ from pathlib import Path
 from typing import Callable
 
 from liplab.errors import InputError
-from liplab.evaluation.experiments import code_key
 from liplab.io_utils import atomic_write_text
 from liplab.log import log
 
-RECIPE = Path(__file__).resolve().parents[2] / "datasets" / "default.toml"
+PACKAGE = Path(__file__).resolve().parent
 
 
+# ------------------------------------------------------------------------------ code keys
+def _module_file(name: str) -> Path | None:
+    rel = name.split(".")[1:]
+    base = PACKAGE.joinpath(*rel)
+    for cand in (base.with_suffix(".py"), base / "__init__.py"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def _imports_of(path: Path, module: str) -> set[str]:
+    """liplab modules a source file imports (module level and inside functions), resolved to files."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    pkg = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = pkg.split(".")
+                base = base[:len(base) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            names = [mod] + [f"{mod}.{a.name}" for a in node.names]
+        else:
+            continue
+        for n in names:
+            if n == "liplab" or n.startswith("liplab."):
+                # the module itself and every package on the way (their __init__ runs on import)
+                parts = n.split(".")
+                for k in range(1, len(parts) + 1):
+                    if _module_file(".".join(parts[:k])) is not None:
+                        out.add(".".join(parts[:k]))
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def import_closure(module: str) -> frozenset[str]:
+    """Every liplab module that importing ``module`` (and calling its functions) can load."""
+    seen, todo = set(), [module]
+    while todo:
+        m = todo.pop()
+        if m in seen:
+            continue
+        f = _module_file(m)
+        if f is None:
+            continue
+        seen.add(m)
+        todo.extend(_imports_of(f, m) - seen)
+    return frozenset(seen)
+
+
+def code_key(*modules: str) -> str:
+    """Content hash of the sources of the import closures of ``modules``."""
+    h = hashlib.sha256()
+    for m in sorted(set().union(*(import_closure(x) for x in modules))):
+        h.update(m.encode())
+        h.update(_module_file(m).read_bytes())
+    return h.hexdigest()[:20]
+
+
+# ------------------------------------------------------------------------------ stages
 @dataclass
 class Stage:
+    """One step of the main job: ``run()`` calls library stage functions; ``code`` names the modules
+    whose import closure is the stage's code; ``deps`` the stages whose results it reads."""
+
     name: str
     run: Callable[[], object]
     code: tuple[str, ...]
@@ -62,80 +136,56 @@ class StageRunner:
                 self.seconds[st.name] = float(done.get("seconds", 0.0))
                 self.cached[st.name] = True
                 log(f"stage {st.name}: up to date (cached, key {k})")
-                return
+                return None
         log(f"stage {st.name}: running ({st.what})")
         t0 = time.perf_counter()
-        st.run()
+        result = st.run()
         dt = time.perf_counter() - t0
         self.marker_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(marker, json.dumps({"key": k, "seconds": round(dt, 1), "finished": time.time()}))
         self.keys[st.name] = k
         self.seconds[st.name] = dt
         self.cached[st.name] = False
-        log(f"stage {st.name}: done in {dt:.1f} s")
+        log(f"stage {st.name}: done in {dt:.1f} s" + (f" — {result.summary()}" if hasattr(result, "summary") else ""))
+        return result
 
 
-def _accepts(argv: list[str], option: str) -> bool:
-    """Whether the (sub)command named by ``argv`` has ``option`` (stages gain --workers as they
-    become parallel); follows nested subcommands such as `contours detect`."""
-    import argparse
+def recipe_path() -> Path:
+    """The default recipe shipped with liplab (package data: works from a non-editable install)."""
+    from liplab.resources import recipe
 
-    from liplab.cli import build_parser
-
-    parser = build_parser()
-    for tok in argv:
-        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
-        if not subs or tok not in subs[0].choices:
-            break
-        parser = subs[0].choices[tok]
-    return any(option in a.option_strings for a in parser._actions)
+    return recipe("default")
 
 
-def _cli(*argv, parallel: list[str] | None = None):
-    from liplab.cli import main
+def main_job(dataset: Path, reports: Path, *, profile: str, recipe: Path, executor, generate: bool) -> list[Stage]:
+    """The stages of the main job, in order."""
+    from liplab import stages as S
 
-    argv = [str(a) for a in argv]
-    if parallel and _accepts(argv, parallel[0]):
-        argv += parallel
-    try:
-        code = main(argv)
-    except SystemExit as exc:          # argparse refused the arguments
-        code = exc.code if isinstance(exc.code, int) else 2
-    if code != 0:
-        raise InputError(f"`liplab {' '.join(argv)}` failed with exit code {code}")
-
-
-def stages(dataset: Path, reports: Path, *, profile: str, recipe: Path, scheduler: str | None,
-           generate: bool) -> list[Stage]:
-    """The stages of the main job; ``scheduler``: address of the Dask cluster the parallel stages use."""
-    par = ["--scheduler", scheduler] if scheduler else []
     out = []
     if generate:
-        out.append(Stage("synth", lambda: _cli("synth", recipe, "--out", dataset, "--profile", profile, "--overwrite",
-                                               parallel=par),
-                         ("synth", "dataset"), {"profile": profile, "recipe": Path(recipe).read_text()},
+        out.append(Stage("synth", lambda: S.run_synth(dataset, executor=executor, overwrite=True, recipe=recipe,
+                                                      profile=profile),
+                         ("liplab.synth.generate",), {"profile": profile, "recipe": Path(recipe).read_text()},
                          what="generate the synthetic dataset"))
     base = ("synth",) if generate else ()
     out += [
-        Stage("inpaint", lambda: _cli("inpaint", dataset, "--overwrite", parallel=par), ("inpaint", "dataset"), deps=base,
-              what="geometry-guided tattoo inpainting"),
-        Stage("contours", lambda: (_cli("contours", "train", dataset, "--out", dataset / "detectors", "--overwrite"),
-                                   _cli("contours", "detect", dataset, "--models", dataset / "detectors",
-                                        "--overwrite", parallel=par)),
-              ("contours", "dataset"), deps=("inpaint",), what="train and run the boosted lip-contour detectors"),
-        Stage("track", lambda: _cli("track", dataset, "--overwrite", parallel=par), ("tracking", "dataset"), deps=base,
-              what="coarse monocular tracking"),
-        Stage("correspond", lambda: _cli("correspond", dataset, "--overwrite"),
-              ("geometry", "correction.py"), deps=("track",), what="dense tracker↔HQ correspondence (§4.1)"),
-        Stage("contour_baseline", lambda: _cli("baseline", dataset, "--overwrite"),
-              ("evaluation/contour_baseline.py", "tracking"), deps=("track", "contours", "correspond"),
+        Stage("inpaint", lambda: S.run_inpaint(dataset, executor=executor, overwrite=True),
+              ("liplab.inpaint.run",), deps=base, what="geometry-guided tattoo inpainting"),
+        Stage("contours", lambda: (S.run_contours_train(dataset, overwrite=True),
+                                   S.run_contours_detect(dataset, executor=executor, overwrite=True))[1],
+              ("liplab.contours.run",), deps=("inpaint",), what="train and run the boosted lip-contour detectors"),
+        Stage("track", lambda: S.run_track(dataset, executor=executor, overwrite=True), ("liplab.tracking.run",),
+              deps=base, what="coarse monocular tracking"),
+        Stage("correspond", lambda: S.run_correspond(dataset, overwrite=True), ("liplab.correction.correspond",),
+              deps=("track",), what="dense tracker↔HQ correspondence (§4.1)"),
+        Stage("contour_baseline", lambda: S.run_baseline(dataset, overwrite=True),
+              ("liplab.evaluation.contour_baseline",), deps=("track", "contours", "correspond"),
               what="model-based Contour baseline"),
-        Stage("protocols", lambda: _cli("evaluate", "all", "--dataset", dataset, "--reports", reports,
-                                                  parallel=par),
-              ("evaluation", "features.py", "regress.py", "correction.py", "geometry"),
+        Stage("protocols", lambda: S.run_evaluate(dataset, executor=executor, reports=reports),
+              ("liplab.evaluation.protocols", "liplab.evaluation.ladder"), {"reports": str(reports)},
               deps=("contours", "correspond", "contour_baseline"), what="train PS/MS/GR and run every protocol"),
-        Stage("figures", lambda: make_figures(dataset, reports), ("evaluation",), deps=("protocols",),
-              what="figures"),
+        Stage("figures", lambda: make_figures(dataset, reports), ("liplab.evaluation.figures", "liplab.evaluation.protocols"),
+              deps=("protocols",), what="figures"),
     ]
     return out
 
@@ -183,6 +233,7 @@ REPORT_FILES = {
     "affine_vs_rbf.md": "Affine vs RBF: cross-validation and tracking error",
     "hyperparameters.md": "λ/σ cross-validation grid (figure hyperparameters.png)",
     "outdoor.md": "Outdoor takes and unseen subjects, with ground truth",
+    "ladder.md": "Diagnosis ladder: oracle targets, oracle features, a constant floor, Ours; the registration error",
     "front_end.md": "Front end: inpainting PSNR/SSIM, contour F-measures, tracker error",
     "synth.md": "The synthetic world: generation time per stage, the tracker's representational floor",
     "performance.md": "Benchmarks (`liplab bench`), each against a reference implementation",
@@ -216,24 +267,19 @@ def write_readme(reports: Path, runner: StageRunner, dataset: Path, wall: float,
 
 def reproduce(*, dataset: Path | None = None, profile: str = "default", reports: Path = Path("reports"),
               workers: int | None = None, scheduler: str | None = None) -> Path:
-    """Run every stage (cached ones are skipped). With ``workers`` (or ``scheduler``) one Dask
-    cluster serves all the parallel stages: its workers stay warm (imports, caches) between stages."""
+    """Run every stage (cached ones are skipped) with one executor for all the parallel stages."""
     from liplab.parallel import Executor
 
-    with Executor(workers, scheduler) as executor:
-        address = executor.client.scheduler.address if executor.distributed else None
-        return _reproduce(dataset, profile, reports, address)
-
-
-def _reproduce(dataset: Path | None, profile: str, reports: Path, scheduler: str | None) -> Path:
     t0 = time.perf_counter()
     generate = dataset is None
     dataset = Path(dataset or Path("datasets") / profile).absolute()
     reports = Path(reports).absolute()
-    reports.mkdir(parents=True, exist_ok=True)
     if not generate and not (dataset / "dataset.usda").exists():
         raise InputError(f"{dataset} is not a liplab dataset")
+    reports.mkdir(parents=True, exist_ok=True)
     runner = StageRunner(dataset.parent / f".{dataset.name}.stages" if generate else dataset / ".liplab-stages")
-    for st in stages(dataset, reports, profile=profile, recipe=RECIPE, scheduler=scheduler, generate=generate):
-        runner.run(st)
+    with Executor(workers, scheduler) as executor:
+        for st in main_job(dataset, reports, profile=profile, recipe=recipe_path(), executor=executor,
+                           generate=generate):
+            runner.run(st)
     return write_readme(reports, runner, dataset, time.perf_counter() - t0, profile)

@@ -1,0 +1,194 @@
+"""Training and test data of the correction (§4.2, §5.1): per subject and per take, from the dataset.
+
+Per subject (:class:`SubjectContext`): the tracker's identity and neutral ``C_0`` (model space),
+the §4.1 registration of the tracked reference frame onto the HQ reference (an embedding of
+every tracker vertex on the HQ surface and the model→world similarity), and the resampled HQ
+reference ``Ĥ_ref``. Per take:
+
+* canonical tracked shapes ``C_f`` = the tracked mesh with its estimated pose removed (model space);
+* canonical truth ``Ĥ_f`` = the HQ mesh resampled through the embedding, rigidly aligned to
+  ``Ĥ_ref`` on the stable (skull-attached) vertices, mapped to model space;
+* the correction layer ``y_f`` = 9 scalars per mouth-mask triangle of ``F_Ĥf F_Cf^-1`` (eq. 1);
+* the features ``f`` (:mod:`liplab.correction.model`) from ``C_f`` and the contour maps only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from liplab.errors import InputError
+from liplab.features import inter_ocular
+from liplab.geometry.poses import apply_pose, invert_pose, rigid_pose
+from liplab.log import progress
+from liplab.tracking.model import FaceModel
+
+MONO = "mono"
+
+
+# ------------------------------------------------------------------------------- tracker model
+def load_face_model(dataset_root: str | Path) -> FaceModel:
+    """The tracker's linear model of a dataset (``<root>/tracker/model.npz``)."""
+    return FaceModel.for_dataset(dataset_root)
+
+
+def face_mask(model: FaceModel) -> np.ndarray:
+    """(T,) bool: mouth-mask triangles (all three vertices in the mouth region) — the correction layer."""
+    return model.mouth_vertices[model.faces].all(axis=1)
+
+
+def stable_vertices(model: FaceModel, frac: float = 0.05) -> np.ndarray:
+    """(V,) bool: skull-attached vertices outside the mouth region that no blendshape moves by more
+    than ``frac`` of the largest blendshape motion (used for the rigid alignment of the truth)."""
+    motion = np.linalg.norm(model.blendshapes, axis=-1).max(axis=0)
+    return (~model.mouth_vertices) & (motion <= frac * motion.max())
+
+
+def neutral_shape(model: FaceModel, alpha: np.ndarray) -> np.ndarray:
+    """(V, 3) the model's neutral (all expression weights 0) with identity ``alpha``."""
+    return model.shape(alpha, np.zeros(model.n_blendshapes))
+
+
+# ------------------------------------------------------------------------------ subject context
+@dataclass
+class SubjectContext:
+    """What every take of a subject shares (all from monocular tracking + the reference capture)."""
+
+    name: str
+    model: FaceModel
+    alpha: np.ndarray
+    C0: np.ndarray                         # (V, 3) tracker neutral with the subject's identity, model space
+    tri: np.ndarray | None = None          # embedding of tracker vertices on the HQ topology
+    bary: np.ndarray | None = None
+    model_to_world: np.ndarray | None = None   # (4, 4) similarity of the registration (reference frame)
+    H_ref_hat: np.ndarray | None = None    # (V, 3) resampled HQ reference, world
+    hq_faces: np.ndarray | None = None
+    iod_model: float = 1.0
+
+    @property
+    def has_correspondence(self) -> bool:
+        return self.tri is not None
+
+
+def tracker_identity(subject) -> tuple[np.ndarray, float]:
+    """(alpha, scale) written by `liplab track` into the subject's "tracker" array group."""
+    if "tracker" not in subject.array_groups():
+        raise InputError(f"subject {subject.name} has not been tracked yet (run `liplab track` first)")
+    arr = subject.read_arrays("tracker")
+    return np.asarray(arr["alpha"], np.float64), float(np.asarray(arr.get("scale", 1.0)))
+
+
+def load_subject_context(subject, model: FaceModel, *, need_correspondence: bool = True) -> SubjectContext:
+    alpha, _ = tracker_identity(subject)
+    C0 = neutral_shape(model, alpha)
+    ctx = SubjectContext(name=subject.name, model=model, alpha=alpha, C0=C0,
+                         iod_model=float(inter_ocular(model.landmarks(C0))))
+    if "correspondence" in subject.array_groups():
+        a = subject.read_arrays("correspondence")
+        ctx.tri, ctx.bary = a["tri"].astype(np.int64), a["bary"].astype(np.float64)
+        ctx.model_to_world = a["model_to_world"]
+        ctx.H_ref_hat = a["H_ref_hat"]
+        ctx.hq_faces = a["hq_faces"].astype(np.int64)
+    elif need_correspondence:
+        raise InputError(f"subject {subject.name} has no tracker↔HQ correspondence (run `liplab correspond` first)")
+    return ctx
+
+
+# --------------------------------------------------------------------------------- per take
+def canonical_tracker(take) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Canonical tracked shapes (F, V, 3) in model space, poses (F, 4, 4) model→world, tracked (F,) bool."""
+    if "Coarse" not in take.meshes():
+        raise InputError(f"take {take.name} has no tracker output (run `liplab track` first)")
+    C_world = take.read_mesh("Coarse").astype(np.float64)
+    poses = take.read_frame_data("Tracker/Coarse", "pose").astype(np.float64)
+    try:
+        tracked = take.read_frame_data("Tracker/Coarse", "tracked").astype(bool).reshape(-1)
+    except InputError:
+        tracked = np.ones(len(C_world), bool)
+    return apply_pose(invert_pose(poses), C_world), poses, tracked
+
+
+def canonical_truth(take, ctx: SubjectContext) -> np.ndarray:
+    """Ĥ_f in model space (F, V, 3): resampled HQ truth, rigidly aligned to Ĥ_ref on stable vertices."""
+    from liplab.geometry import Embedding, resample
+
+    if "GroundTruth" not in take.meshes():
+        raise InputError(f"take {take.name} has no ground truth (HQ) mesh")
+    H = take.read_mesh("GroundTruth").astype(np.float64)
+    Hh = resample(H, ctx.hq_faces, Embedding(ctx.tri, ctx.bary))
+    stable = stable_vertices(ctx.model)
+    M = rigid_pose(Hh[:, stable], np.broadcast_to(ctx.H_ref_hat[stable], Hh[:, stable].shape))
+    aligned = apply_pose(M, Hh)
+    return apply_pose(invert_pose(ctx.model_to_world), aligned)
+
+
+def truth_world(take, ctx: SubjectContext) -> np.ndarray:
+    """Ĥ_f in world coordinates (F, V, 3): the HQ truth resampled at the tracker vertices."""
+    from liplab.geometry import Embedding, resample
+
+    return resample(take.read_mesh("GroundTruth").astype(np.float64), ctx.hq_faces, Embedding(ctx.tri, ctx.bary))
+
+
+def read_contour_maps(take, cam: str = MONO) -> tuple[np.ndarray, np.ndarray]:
+    """(F, H, W) inner and outer likelihood maps of a take (EXR assets ``contours``)."""
+    from liplab.dataset.exr import read_exr
+
+    if "contours" not in take.asset_kinds(cam):
+        raise InputError(f"take {take.name} has no contour maps (run `liplab contours detect` first)")
+    inner, outer = [], []
+    for p in take.assets(cam, "contours"):
+        ch, _ = read_exr(p)
+        if "inner" not in ch or "outer" not in ch:
+            raise InputError(f"{p}: contour map needs channels 'inner' and 'outer', has {sorted(ch)}")
+        inner.append(ch["inner"])
+        outer.append(ch["outer"])
+    return np.stack(inner), np.stack(outer)
+
+
+# ---------------------------------------------------------------------------- training data
+@dataclass
+class TakeData:
+    subject: str
+    take: str
+    X: np.ndarray               # (F, M) features (rows of untracked frames are NaN)
+    Y: np.ndarray | None        # (F, 9 T_mask) correction layer (None without truth)
+    valid: np.ndarray           # (F,) usable frames (tracked, finite features)
+    categories: list[str] = field(default_factory=list)
+
+
+def take_data(take, ctx: SubjectContext, fx: "FeatureExtractor", *, with_layer: bool = True,
+              reconstructor=None) -> TakeData:
+    """Features (and the correction layer when the take has a truth) of one take."""
+    C, poses, tracked = canonical_tracker(take)
+    inner = outer = camera = None
+    if fx.needs_contours():
+        inner, outer = read_contour_maps(take)
+        camera = take.read_camera(MONO)
+        if inner.shape[0] != len(C):
+            raise InputError(f"take {take.name}: {inner.shape[0]} contour maps for {len(C)} tracked frames")
+    X = fx.transform(ctx, C, poses, camera, inner, outer)
+    valid = tracked & np.isfinite(X).all(axis=1)
+    X[~valid] = np.nan
+    Y = None
+    if with_layer:
+        H = canonical_truth(take, ctx)
+        from liplab.geometry import correction_layer
+
+        Y = correction_layer(C, H, ctx.model.faces, face_mask(ctx.model)).reshape(len(C), -1).astype(np.float32)
+    return TakeData(ctx.name, take.name, X, Y, valid, take.categories() or [""] * len(C))
+
+
+def collect(ds, pairs, fx: "FeatureExtractor", model: FaceModel, *, with_layer: bool = True,
+            contexts: dict | None = None) -> list[TakeData]:
+    """TakeData of (subject, take name) pairs, with a progress bar; subject contexts cached in ``contexts``."""
+    contexts = {} if contexts is None else contexts
+    out = []
+    for sub, name in progress(pairs, desc="assemble", total=len(pairs), unit="take"):
+        if sub.name not in contexts:
+            contexts[sub.name] = load_subject_context(sub, model, need_correspondence=with_layer)
+        out.append(take_data(sub.take(name), contexts[sub.name], fx, with_layer=with_layer))
+    return out
+
+
