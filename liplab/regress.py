@@ -667,21 +667,13 @@ def cross_validate_groups(X, Y, groups, sigmas=DEFAULT_SIGMAS, lambdas=DEFAULT_L
     D = Y.shape[1]
     sse = np.zeros((len(sig), lambdas.size))
     per_fold = np.zeros((len(folds), len(sig), lambdas.size))
-    if executor is not None and executor.distributed:
-        E_all = _cv_on_executor(executor, K, X, groups, folds, sig, lambdas, prototype_stride, standardize)
-        for f, (tr, va) in enumerate(folds):
-            for i in range(len(sig)):
-                E = E_all[f * len(sig) + i]
-                sse[i] += E
-                per_fold[f, i] = E / (va.size * D)
-    else:
-        for f, (tr, va) in enumerate(folds):
-            Ktt, Ktv, tvv = _centred_gram_blocks(K, tr, va)
-            for i, sigma in enumerate(sig):
-                Ptr, Pva = _sweep_designs(X[tr], X[va], sigma, prototype_stride, groups[tr], standardize)
-                E = _closed_form_errors(Ptr, Pva, Ktt, Ktv, tvv, lambdas)
-                sse[i] += E
-                per_fold[f, i] = E / (va.size * D)
+    # one (fold, σ) task each, in-process or on a cluster (the same table: BLAS runs on one thread)
+    E_all = _cv_on_executor(executor, K, X, groups, folds, sig, lambdas, prototype_stride, standardize)
+    for f, (tr, va) in enumerate(folds):
+        for i in range(len(sig)):
+            E = E_all[f * len(sig) + i]
+            sse[i] += E
+            per_fold[f, i] = E / (va.size * D)
     total = sum(va.size for _, va in folds) * D
     rows = []
     for i, sigma in enumerate(sig):
@@ -705,8 +697,9 @@ def cv_fold_task(K: np.ndarray, X: np.ndarray, groups: np.ndarray, tr: np.ndarra
 
 
 def _cv_on_executor(executor, K, X, groups, folds, sig, lambdas, prototype_stride, standardize) -> list:
-    from liplab.parallel import Task
+    from liplab.parallel import Executor, Task
 
+    executor = executor or Executor()
     with executor:
         Kf, Xf, gf = executor.scatter(K), executor.scatter(X), executor.scatter(groups)
         tasks = [Task(cv_fold_task, (Kf, Xf, gf, tr, va, sigma, lambdas, prototype_stride, standardize),

@@ -278,7 +278,7 @@ def run_evaluate(dataset, selection: Selection | None = None, *, executor=None, 
     """§6: evaluation protocols (``evaluation/*.toml``): tables and figures in ``reports``."""
     from liplab.dataset import Dataset
     from liplab.evaluation.experiments import Experiment
-    from liplab.evaluation.protocols import protocol_names, run as run_protocol
+    from liplab.evaluation.protocols import ProtocolSkipped, protocol_names, run as run_protocol
 
     ds = Dataset.open(dataset)
     names = protocol_names() if list(protocols) == ["all"] else list(protocols)
@@ -288,8 +288,11 @@ def run_evaluate(dataset, selection: Selection | None = None, *, executor=None, 
                          else None)
         for n in names:
             t0 = time.perf_counter()
-            path = run_protocol(n, ds, reports=Path(reports), exp=exp)
-            rows.append(TakeRow("*", n, "written", 0, time.perf_counter() - t0, detail=str(path)))
+            try:
+                path = run_protocol(n, ds, reports=Path(reports), exp=exp)
+                rows.append(TakeRow("*", n, "written", 0, time.perf_counter() - t0, detail=str(path)))
+            except ProtocolSkipped as why:
+                rows.append(TakeRow("*", n, "skipped", 0, time.perf_counter() - t0, detail=f"{n}: skipped ({why})"))
     return StageReport("evaluate", rows, t.seconds, info={"reports": str(reports)})
 
 

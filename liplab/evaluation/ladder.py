@@ -110,7 +110,9 @@ def run_ladder(proto, ds, exp):
 
     emb = exp.true_embedding
     if emb is None:
-        raise InputError(f"{ds.root} has no known correspondence (truth/correspondence.npz): the ladder needs the "
+        from liplab.evaluation.protocols import ProtocolSkipped
+
+        raise ProtocolSkipped(f"{ds.root} has no known correspondence (truth/correspondence.npz): the ladder needs the "
                          "world's truth; run it on a synthetic dataset")
     subs = train_subjects(ds)
     subjects = proto.get("test_subjects", subs)

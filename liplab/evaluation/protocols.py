@@ -13,6 +13,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from dataclasses import dataclass
+from typing import Callable
+
 from liplab.errors import InputError
 from liplab.evaluation.experiments import (METRIC_COLUMNS, METRIC_LABELS, Experiment, ModelSpec, frame_errors,
                                            standard_specs, test_takes)
@@ -30,9 +33,34 @@ def protocol_names() -> list[str]:
     from liplab.resources import protocol_names as names
 
     return names()
-KNOWN_KEYS = {"protocol", "title", "description", "test_subjects", "test_takes", "regressor", "features", "methods",
-              "paper", "paper_note", "sigmas", "lambdas", "outdoor_subjects", "unseen_subjects", "feature_sets",
-              "regressors"}
+#: keys every protocol TOML may have; a protocol declares its own on top (:func:`protocol`)
+COMMON_KEYS = frozenset({"protocol", "title", "description", "paper", "paper_note"})
+
+
+class ProtocolSkipped(InputError):
+    """The protocol cannot apply to this dataset (no truth, no outdoor takes, one subject only...):
+    reported as skipped with the reason, not as a failure."""
+
+
+@dataclass(frozen=True)
+class Protocol:
+    name: str
+    run: Callable
+    keys: frozenset
+
+
+PROTOCOLS: dict[str, Protocol] = {}
+
+
+def protocol(name: str, *keys: str):
+    """Declare a protocol runner ``fn(proto, ds, exp) -> (markdown, table, per-frame errors or None)``
+    and the TOML keys it reads."""
+    def register(fn):
+        PROTOCOLS[name] = Protocol(name, fn, COMMON_KEYS | frozenset(keys))
+        return fn
+    return register
+
+
 METHOD_LABELS = {"base": "Base (tracker)", "contour": "Contour (model-based)", "ps": "Ours (PS)",
                  "ms": "Ours (MS)", "gr": "Ours (GR)"}
 
@@ -49,11 +77,11 @@ def load_protocol(name_or_path: str) -> dict:
         proto = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as err:
         raise InputError(f"{p}: not valid TOML ({err})") from None
-    unknown = sorted(set(proto) - KNOWN_KEYS)
+    if proto.get("protocol") not in PROTOCOLS:
+        raise InputError(f"{p}: protocol = {proto.get('protocol')!r} is not one of {', '.join(PROTOCOLS)}")
+    unknown = sorted(set(proto) - PROTOCOLS[proto["protocol"]].keys)
     if unknown:
-        raise InputError(f"{p}: unknown key(s) {', '.join(unknown)}")
-    if proto.get("protocol") not in RUNNERS:
-        raise InputError(f"{p}: protocol = {proto.get('protocol')!r} is not one of {', '.join(RUNNERS)}")
+        raise InputError(f"{p}: unknown key(s) {', '.join(unknown)} for protocol {proto['protocol']}")
     proto.setdefault("title", proto["protocol"])
     proto["_path"] = str(p)
     return proto
@@ -79,6 +107,22 @@ def _md_table(df: pd.DataFrame) -> str:
 
 
 # ------------------------------------------------------------------------- method meshes
+def model_for(method: str, subject: str, specs: dict) -> ModelSpec | None:
+    """The model a learned method uses on a subject's takes: PS its own (None if it has no training
+    takes), MS the multi-person one, GR the one trained without the subject (for subjects never
+    trained on, GR is the MS model); None for base and contour."""
+    if method == "ps":
+        return specs.get(f"ps:{subject}")
+    if method == "ms":
+        return specs.get("ms")
+    if method == "gr":
+        ms = specs.get("ms")
+        return specs.get(f"gr:{subject}", ms if ms is not None and subject not in ms.subjects else None)
+    if method in ("base", "contour"):
+        return None
+    raise InputError(f"unknown method {method!r}; use base, contour, ps, ms, gr")
+
+
 def method_meshes(exp: Experiment, subject: str, take: str, methods: list[str], specs: dict, *,
                   write: bool = True) -> dict[str, np.ndarray]:
     """World meshes of each method on one test take (base = tracker, contour = model-based baseline)."""
@@ -90,29 +134,16 @@ def method_meshes(exp: Experiment, subject: str, take: str, methods: list[str], 
         elif m == "contour":
             if "Corrected/contour_baseline" in tk.meshes():
                 out[m] = tk.read_mesh("Corrected/contour_baseline").astype(np.float64)
-        elif m == "ps":
-            if f"ps:{subject}" in specs:
-                out[m] = exp.corrected(specs[f"ps:{subject}"], subject, take, write=write)
-        elif m == "ms":
-            out[m] = exp.corrected(specs["ms"], subject, take, write=write)
-        elif m == "gr":
-            spec = specs.get(f"gr:{subject}", specs["ms"] if subject not in specs["ms"].subjects else None)
+        else:
+            spec = model_for(m, subject, specs)
             if spec is not None:
                 out[m] = exp.corrected(spec, subject, take, write=write)
-        else:
-            raise InputError(f"unknown method {m!r}; use base, contour, ps, ms, gr")
     return out
 
 
 def collect_errors(exp, pairs, methods, specs, *, surface=True) -> pd.DataFrame:
-    # one task per take when the experiment has a cluster (None in-process)
-    frames = cluster_errors(exp, [(s, t, methods, {}, {}) for s, t in pairs], specs, surface=surface, write=True)
-    if frames is not None:
-        return pd.concat(frames, ignore_index=True)
-    frames = []
-    for s, t in pairs:
-        frames.append(frame_errors(exp, s, t, method_meshes(exp, s, t, methods, specs), surface=surface))
-    return pd.concat(frames, ignore_index=True)
+    """Per-frame errors of ``methods`` on the test takes ``pairs`` (corrected meshes written to the takes)."""
+    return take_errors(exp, [(s, t, methods, {}, {}) for s, t in pairs], specs, surface=surface, write=True)
 
 
 def summary_table(err: pd.DataFrame, methods, *, by: str | None = None, seed: int = 0) -> pd.DataFrame:
@@ -222,6 +253,7 @@ def _header(proto, ds, seconds=None, exp=None):
     return "\n".join(lines) + "\n"
 
 
+@protocol("table1", "test_subjects", "test_takes", "regressor", "features", "methods")
 def run_table1(proto, ds, exp):
     subjects = proto.get("test_subjects", ["S1", "S2", "S3", "S4"])
     _check_subjects(ds, subjects, "test subjects")
@@ -285,15 +317,7 @@ def run_features(proto, ds, exp, *, cv: bool):
     subjects = proto.get("test_subjects", list(subs))
     _check_subjects(ds, subjects, "test subjects")
     pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
-    # one task per take when the experiment has a cluster (None in-process: the loop below)
-    done = cluster_errors(exp, [(s, tk, ["base"], {f: specs[f] for f in fsets}, {}) for s, tk in pairs], {})
-    frames = [] if done is None else done
-    for s, tk in (pairs if done is None else []):
-        meshes = {"base": ds.subject(s).take(tk).read_mesh("Coarse").astype(np.float64)}
-        for f in fsets:
-            meshes[f] = exp.corrected(specs[f], s, tk)
-        frames.append(frame_errors(exp, s, tk, meshes))
-    err = pd.concat(frames, ignore_index=True)
+    err = take_errors(exp, [(s, tk, ["base"], {f: specs[f] for f in fsets}, {}) for s, tk in pairs], {})
     methods = ["base"] + fsets
     t = summary_table(err, methods)
     t["paper_cm"] = [_fmt(*paper[m]) if m in paper else "" for m in t["method"]]
@@ -303,6 +327,7 @@ def run_features(proto, ds, exp, *, cv: bool):
     return "\n".join(md), t, err
 
 
+@protocol("affine_vs_rbf", "test_subjects", "test_takes", "features")
 def run_affine_vs_rbf(proto, ds, exp):
     from liplab.evaluation.experiments import train_subjects
 
@@ -313,16 +338,7 @@ def run_affine_vs_rbf(proto, ds, exp):
     cvt = pd.DataFrame([r for r in rows if r])
     subjects = proto.get("test_subjects", list(subs))
     pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
-    # one task per take when the experiment has a cluster (None in-process: the loop below)
-    done = cluster_errors(exp, [(s, tk, ["base"], {r: specs[r] for r in ("affine", "rbf")}, {}) for s, tk in pairs],
-                          {})
-    frames = [] if done is None else done
-    for s, tk in (pairs if done is None else []):
-        meshes = {"base": ds.subject(s).take(tk).read_mesh("Coarse").astype(np.float64)}
-        for r in ("affine", "rbf"):
-            meshes[r] = exp.corrected(specs[r], s, tk)
-        frames.append(frame_errors(exp, s, tk, meshes))
-    err = pd.concat(frames, ignore_index=True)
+    err = take_errors(exp, [(s, tk, ["base"], {r: specs[r] for r in ("affine", "rbf")}, {}) for s, tk in pairs], {})
     t = summary_table(err, ["base", "affine", "rbf"])
     checks = ordering_checks(err, [("rbf", "<", "affine"), ("affine", "<", "base")])
     md = ["## Cross-validation error (RMS of the correction layer on held-out clips)", "", _md_table(cvt), "",
@@ -332,6 +348,7 @@ def run_affine_vs_rbf(proto, ds, exp):
     return "\n".join(md), table, err
 
 
+@protocol("hyperparameters", "features", "sigmas", "lambdas")
 def run_hyperparameters(proto, ds, exp):
     from liplab.evaluation.experiments import train_subjects
 
@@ -366,6 +383,7 @@ def run_hyperparameters(proto, ds, exp):
     return "\n".join(md), cv, None
 
 
+@protocol("outdoor", "outdoor_subjects", "unseen_subjects")
 def run_outdoor(proto, ds, exp):
     from liplab.evaluation.experiments import train_subjects
 
@@ -381,17 +399,9 @@ def run_outdoor(proto, ds, exp):
                 raise InputError(f"protocol lists {s} as unseen but it has training takes")
             groups += [(s, t, "unseen studio") for t in ds.subject(s).takes() if t.startswith("test_")]
     if not groups:
-        raise InputError("the dataset has none of the protocol's outdoor or unseen-subject takes")
-    # one task per take when the experiment has a cluster (None in-process: the loop below)
-    done = cluster_errors(exp, [(s, tk, ["base", "ms", "gr"] + (["ps"] if f"ps:{s}" in specs else []), {},
-                                 {"group": f"{g}: {s}"}) for s, tk, g in groups], specs, write=True)
-    frames = [] if done is None else done
-    for s, tk, g in (groups if done is None else []):
-        methods = ["base", "ms", "gr"] + (["ps"] if f"ps:{s}" in specs else [])
-        e = frame_errors(exp, s, tk, method_meshes(exp, s, tk, methods, specs))
-        e["group"] = f"{g}: {s}"
-        frames.append(e)
-    err = pd.concat(frames, ignore_index=True)
+        raise ProtocolSkipped("the dataset has none of the protocol's outdoor or unseen-subject takes")
+    err = take_errors(exp, [(s, tk, ["base", "ms", "gr"] + (["ps"] if f"ps:{s}" in specs else []), {},
+                             {"group": f"{g}: {s}"}) for s, tk, g in groups], specs, write=True)
     t = summary_table(err, ["base", "ps", "ms", "gr"], by="group")
     checks = ordering_checks(err, [("gr", "<", "base"), ("ms", "<", "base")])
     md = ["## Outdoor takes (phone camera, other lighting, more head motion) and unseen subjects", "",
@@ -401,14 +411,21 @@ def run_outdoor(proto, ds, exp):
     return "\n".join(md), t, err
 
 
-RUNNERS = {
-    "table1": run_table1,
-    "table2": lambda p, d, e: run_features(p, d, e, cv=True),
-    "table3": lambda p, d, e: run_features(p, d, e, cv=False),
-    "affine_vs_rbf": run_affine_vs_rbf,
-    "hyperparameters": run_hyperparameters,
-    "outdoor": run_outdoor,
-}
+@protocol("table2", "feature_sets")
+def run_table2(proto, ds, exp):
+    return run_features(proto, ds, exp, cv=True)
+
+
+@protocol("table3", "feature_sets", "test_subjects", "test_takes")
+def run_table3(proto, ds, exp):
+    return run_features(proto, ds, exp, cv=False)
+
+
+@protocol("ladder", "test_subjects", "test_takes", "oracle_targets")
+def run_ladder(proto, ds, exp):
+    from liplab.evaluation.ladder import run_ladder as ladder
+
+    return ladder(proto, ds, exp)
 
 
 def run(name_or_path: str, dataset, *, reports: Path = Path("reports"), exp: Experiment | None = None) -> Path:
@@ -419,10 +436,15 @@ def run(name_or_path: str, dataset, *, reports: Path = Path("reports"), exp: Exp
     ds = dataset if hasattr(dataset, "root") else Dataset.open(dataset)
     exp = exp or Experiment(ds)
     t0 = time.perf_counter()
-    body, table, err = RUNNERS[proto["protocol"]](proto, ds, exp)
     reports = Path(reports)
     reports.mkdir(parents=True, exist_ok=True)
     name = proto["protocol"]
+    try:
+        body, table, err = PROTOCOLS[name].run(proto, ds, exp)
+    except ProtocolSkipped as why:
+        atomic_write_text(reports / f"{name}.md", _header(proto, ds) + f"\n**Skipped on this dataset:** {why}\n")
+        log(f"protocol {name} skipped: {why}; wrote {reports / (name + '.md')}")
+        raise
     atomic_write_text(reports / f"{name}.csv", table.to_csv(index=False))
     if err is not None:
         atomic_write_text(reports / f"{name}_frames.csv", err.to_csv(index=False))
@@ -433,6 +455,7 @@ def run(name_or_path: str, dataset, *, reports: Path = Path("reports"), exp: Exp
     return reports / f"{name}.md"
 
 
+@protocol("synth", "max_frames")
 def run_synth(proto, ds, exp):
     """The synthetic world: generation time per stage and the tracker's representational floor."""
     import json
@@ -442,7 +465,7 @@ def run_synth(proto, ds, exp):
     from liplab.synth.recipe import parse_recipe
 
     if not ds.recipe_text:
-        raise InputError(f"{ds.root} was not generated by `liplab synth` (no recipe): nothing to report")
+        raise ProtocolSkipped(f"{ds.root} was not generated by `liplab synth` (no recipe): nothing to report")
     raw = tomllib.loads(ds.recipe_text)
     rec = parse_recipe(raw, ds.provenance.get("profile", "default"))
     log_path = ds.root / "generation_log.json"
@@ -497,10 +520,9 @@ def run_synth(proto, ds, exp):
     return "\n".join(md), floor, None
 
 
-RUNNERS["synth"] = run_synth
-KNOWN_KEYS.add("max_frames")
 
 
+@protocol("front_end", "detectors", "inpaint_step", "tolerance_px", "contour_frames")
 def run_front_end(proto, ds, exp):
     """Inpainting quality, contour F-measures and the coarse tracker's error (reports/front_end.md)."""
     from liplab.contours.run import evaluate_dataset as contours_eval, rows_markdown
@@ -528,18 +550,8 @@ def run_front_end(proto, ds, exp):
     return "\n".join(parts), pd.concat(tables, ignore_index=True), None
 
 
-RUNNERS["front_end"] = run_front_end
-KNOWN_KEYS.update({"detectors", "inpaint_step", "tolerance_px", "contour_frames"})
 
 
-def _run_ladder(proto, ds, exp):
-    from liplab.evaluation.ladder import run_ladder
-
-    return run_ladder(proto, ds, exp)
-
-
-RUNNERS["ladder"] = _run_ladder
-KNOWN_KEYS.add("oracle_targets")
 
 
 # --------------------------------------------------------------------- per-take tasks (executor)
@@ -567,35 +579,23 @@ def _models_used(jobs, specs: dict) -> dict:
     """The ModelSpecs :func:`method_meshes` and the extra meshes of ``jobs`` will use (by name)."""
     used = {}
     for s, _t, methods, extra, _c in jobs:
-        for m in methods:
-            if m == "ps":
-                spec = specs.get(f"ps:{s}")
-            elif m == "ms":
-                spec = specs.get("ms")
-            elif m == "gr":
-                ms = specs.get("ms")
-                spec = specs.get(f"gr:{s}", ms if ms is not None and s not in ms.subjects else None)
-            else:
-                spec = None
+        for spec in [model_for(m, s, specs) for m in methods] + list(extra.values()):
             if spec is not None:
                 used[spec.name] = spec
-        for spec in extra.values():
-            used[spec.name] = spec
     return used
 
 
-def cluster_errors(exp, jobs, specs: dict, *, surface: bool = True, write: bool = False) -> list | None:
-    """Per-frame error tables of ``jobs`` [(subject, take, methods, extra, columns)], one
-    :func:`take_errors_task` per take on ``exp.executor``; None when the experiment has no cluster.
+def take_errors(exp, jobs, specs: dict, *, surface: bool = True, write: bool = False) -> pd.DataFrame:
+    """Per-frame error table of ``jobs`` [(subject, take, methods, extra, columns)]: one
+    :func:`take_errors_task` per take on the experiment's executor (in-process by default; the
+    same table on a cluster).
 
-    Every model the tasks need is trained (or loaded) here first, so the workers only load them from
+    Every model the tasks need is trained (or loaded) here first, so the tasks only load them from
     the model cache and no two workers train the same model.
     """
-    from liplab.parallel import Task
+    from liplab.parallel import Executor, Task
 
-    ex = getattr(exp, "executor", None)
-    if ex is None or not ex.distributed:
-        return None
+    ex = getattr(exp, "executor", None) or Executor()
     with ex:
         for spec in _models_used(jobs, specs).values():
             exp.get_model(spec)
@@ -605,4 +605,4 @@ def cluster_errors(exp, jobs, specs: dict, *, surface: bool = True, write: bool 
             tasks.append(Task(take_errors_task, (str(exp.ds.root), str(Path(exp.models_dir).resolve()), s, t,
                                                  list(methods), dict(specs), dict(extra), dict(columns), surface,
                                                  write), f"{s}/{t} frames 0-{max(n - 1, 0)}"))
-        return ex.run(tasks, desc="evaluate")
+        return pd.concat(ex.run(tasks, desc="evaluate"), ignore_index=True)

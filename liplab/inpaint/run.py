@@ -313,17 +313,14 @@ def inpaint_dataset(root: str | os.PathLike, *, subjects: list[str] | None = Non
                 if KIND in t.asset_kinds(camera):
                     raise InputError(f"take {sname}/{tname} already has {KIND} assets for camera {camera} "
                                      f"(use --overwrite to replace them)")
-    if executor is not None and executor.distributed:
-        from liplab.parallel import Task
+    from liplab.parallel import Executor, Task
 
-        tasks = [Task(inpaint_subject_task, (str(ds.root), sname, list(tnames), camera, overwrite, params),
-                      f"{sname} takes {', '.join(tnames)}") for sname, tnames in todo]
-        with executor:
-            for rows in executor.run(tasks, desc="inpaint"):
-                summary.takes.extend(rows)
-        return summary
-    for sname, tnames in todo:
-        summary.takes.extend(_inpaint_subject(ds.subject(sname), tnames, camera, overwrite, params, True))
+    # one task per subject (its lip texture is built once), in-process or on a cluster
+    tasks = [Task(inpaint_subject_task, (str(ds.root), sname, list(tnames), camera, overwrite, params),
+                  f"{sname} takes {', '.join(tnames)}") for sname, tnames in todo]
+    with (executor or Executor()) as ex:
+        for rows in ex.run(tasks, desc="inpaint"):
+            summary.takes.extend(rows)
     return summary
 
 

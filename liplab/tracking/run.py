@@ -213,41 +213,12 @@ def track_dataset(root, *, subjects: list[str] | None = None, takes: list[str] |
         if done:
             raise InputError(f"{len(done)} take(s) already have a Coarse tracker mesh ({', '.join(done[:4])}"
                              f"{' ...' if len(done) > 4 else ''}); use --overwrite to replace them")
-    if executor is not None and executor.distributed:
-        task_model = str(Path(model_arg).resolve()) if isinstance(model_arg, (str, os.PathLike)) else model_arg
-        return _track_on_executor(executor, ds, plan, model, task_model, landmarks, camera, st, identity_frames,
-                                  overwrite)
-    out = TrackSummary()
-    results, lines, failed = out.results, out.lines, out.failed
-    identities: dict[str, Identity] = {}
-    for subj, name in progress(plan, desc="track", total=len(plan), unit="take"):
-        if subj.name not in identities:
-            ident, fitted = subject_identity(subj, model, source, camera, st, identity_frames=identity_frames)
-            identities[subj.name] = ident
-            if fitted:
-                lines.append(f"{subj.dir / 'subject.usda'}: /Subject/{IDENTITY_GROUP} identity (alpha, scale "
-                             f"{ident.scale:.4g} cm/unit) fitted on {ident.frames} frame(s), median landmark "
-                             f"distance {ident.residual:.2f}% of the inter-ocular distance")
-        ident = identities[subj.name]
-        take = subj.take(name)
-        try:
-            tr, lm = track_take(take, model, ident, source, camera, st)
-        except InputError as err:
-            failed.append(f"{subj.name}/{name}: {err}")
-            continue
-        path = write_track(take, model, ident, tr, lm, source_name=source.name, settings=st, overwrite=overwrite)
-        F = len(tr.tracked)
-        res = TakeResult(subj.name, name, path, F, tr.n_untracked, F / max(tr.seconds, 1e-9), tr.reasons)
-        results.append(res)
-        extra = ""
-        if tr.n_untracked:
-            first = sorted(tr.reasons)[:5]
-            extra = (f"; {tr.n_untracked} untracked frame(s) hold the previous shape "
-                     f"(frames {', '.join(map(str, first))}{' ...' if tr.n_untracked > 5 else ''}: "
-                     f"{tr.reasons[first[0]]})")
-        lines.append(f"{path}: /Take/{COARSE} ({F} frames, {model.n_vertices} vertices, pose, weights, tracked) "
-                     f"at {res.fps:.0f} frames/s{extra}")
-    return out
+    # the identities first (one task per subject), then one task per take: in-process or on a cluster
+    from liplab.parallel import Executor
+
+    task_model = str(Path(model_arg).resolve()) if isinstance(model_arg, (str, os.PathLike)) else model_arg
+    return _track_on_executor(executor or Executor(), ds, plan, model, task_model, landmarks, camera, st,
+                              identity_frames, overwrite)
 
 
 # ------------------------------------------------------------------------------ tasks (executor)

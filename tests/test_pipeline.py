@@ -1,0 +1,93 @@
+"""The main job (liplab.pipeline): stage cache keys from import closures, reruns, the whole job."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from liplab import pipeline
+from liplab.pipeline import Stage, StageRunner, import_closure
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_import_closure_follows_function_local_imports():
+    # inpainting renders the reference texture through the synthetic world's renderer: a renderer
+    # change must rerun it (the hand-written code keys of the old main job missed this)
+    inpaint = import_closure("liplab.inpaint.run")
+    assert "liplab.synth.render" in inpaint and "liplab.dataset" in inpaint
+    track = import_closure("liplab.tracking.run")
+    assert "liplab.tracking.fit" in track and not any(m.startswith("liplab.inpaint") for m in track)
+    assert "liplab.inpaint.run" not in import_closure("liplab.correction.correspond")
+
+
+def test_cache_reruns_exactly_the_stages_a_change_affects(tmp_path, monkeypatch):
+    sources = {"m.a": "1", "m.b": "1", "m.c": "1"}
+    monkeypatch.setattr(pipeline, "code_key", lambda *mods: "|".join(sources[m] for m in mods))
+    calls = []
+
+    def stages(opt="x"):
+        return [Stage("a", lambda: calls.append("a"), ("m.a",), {"opt": opt}),
+                Stage("b", lambda: calls.append("b"), ("m.b",), deps=("a",)),
+                Stage("c", lambda: calls.append("c"), ("m.c",))]
+
+    def run(**kw):
+        runner = StageRunner(tmp_path / "markers")
+        for st in stages(**kw):
+            runner.run(st)
+        return runner
+
+    run()
+    assert calls == ["a", "b", "c"]
+    calls.clear()
+    r = run()                                   # nothing changed: nothing reruns
+    assert calls == [] and all(r.cached.values())
+    sources["m.a"] = "2"                        # a's code changed: a and what depends on it
+    run()
+    assert calls == ["a", "b"]
+    calls.clear()
+    run(opt="y")                                # an option of a changed: the same
+    assert calls == ["a", "b"]
+    calls.clear()
+    sources["m.c"] = "2"
+    run(opt="y")
+    assert calls == ["c"]
+
+
+def test_main_job_stages_call_the_library_not_the_cli():
+    # the main job is one walk through liplab.stages: no stage imports the CLI
+    for st in pipeline.main_job(Path("/nonexistent"), Path("/nonexistent"), profile="quick",
+                                recipe=pipeline.recipe_path(), executor=None, generate=True):
+        assert not any(m.startswith("liplab.cli") for mod in st.code for m in import_closure(mod)), st.name
+    assert not any(m.startswith("liplab.cli") for m in import_closure("liplab.pipeline"))
+
+
+@pytest.mark.slow
+def test_reproduce_quick_end_to_end_and_resume(tmp_path):
+    """`liplab reproduce --profile quick` writes every report; a second run reruns nothing."""
+    env = {**os.environ, "LIPLAB_PROGRESS": "0"}
+    cmd = [sys.executable, "-m", "liplab", "reproduce", "--profile", "quick", "--reports", str(tmp_path / "rep")]
+    subprocess.run(cmd, cwd=tmp_path, env=env, check=True, capture_output=True, text=True, timeout=1800)
+    for f in ("table1.md", "ladder.md", "outdoor.md", "front_end.md", "README.md"):
+        assert (tmp_path / "rep" / f).is_file(), f
+    again = subprocess.run(cmd, cwd=tmp_path, env=env, check=True, capture_output=True, text=True, timeout=600)
+    assert again.stderr.count("up to date (cached") >= 8 and "running" not in again.stderr
+
+
+@pytest.mark.slow
+def test_non_editable_install_runs_the_quick_job(tmp_path):
+    """`pip install .` (not editable) in a fresh venv finds the recipe and the protocols (package data)."""
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    pip = venv / "bin" / "pip"
+    subprocess.run([str(pip), "install", "-q", str(ROOT)], check=True, timeout=1800)
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    env = {**os.environ, "LIPLAB_PROGRESS": "0"}
+    subprocess.run([str(venv / "bin" / "liplab"), "reproduce", "--profile", "quick"], cwd=work, env=env, check=True,
+                   capture_output=True, text=True, timeout=1800)
+    assert (work / "reports" / "quick" / "table1.md").is_file()
