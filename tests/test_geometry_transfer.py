@@ -184,3 +184,41 @@ def test_float32_layer_application_is_close_and_identity_exact(big):
     np.testing.assert_array_equal(rec32.reconstruct(V, rec32.identity_layer()), V)
     with pytest.raises(InputError, match="precision"):
         Reconstructor(V, F, mask, precision="float16")
+
+
+def test_batched_result_is_bitwise_independent_of_threads_and_batch_split(big, monkeypatch):
+    """Each frame's reconstruction depends on that frame only: thread count, chunking, batch size."""
+    V, H, poses, rec = big["V"], big["H"], big["poses"], big["rec"]
+    C_world = apply_pose(poses, np.broadcast_to(V, H.shape))
+    layer = rec.correction_layer(np.broadcast_to(V, H.shape), H)
+    for lay in (layer, layer.astype(np.float32)):            # the RBF network predicts float32
+        outs = []
+        for n in ("1", "2", "3", "4"):
+            monkeypatch.setenv("LIPLAB_NUM_THREADS", n)
+            outs.append(rec.reconstruct(C_world, lay, pose=poses))
+        split = np.concatenate([rec.reconstruct(C_world[:1], lay[:1], pose=poses[:1]),
+                                rec.reconstruct(C_world[1:4], lay[1:4], pose=poses[1:4]),
+                                rec.reconstruct(C_world[4:], lay[4:], pose=poses[4:])])
+        single = np.stack([rec.reconstruct(C_world[b], lay[b], pose=poses[b]) for b in range(len(H))])
+        for X in outs[1:] + [split, single]:
+            np.testing.assert_array_equal(X, outs[0])
+    # canonical frames, one layer broadcast over the batch
+    monkeypatch.setenv("LIPLAB_NUM_THREADS", "2")
+    X = rec.reconstruct(H, layer[0])
+    monkeypatch.setenv("LIPLAB_NUM_THREADS", "1")
+    np.testing.assert_array_equal(X, np.stack([rec.reconstruct(h, layer[0]) for h in H]))
+
+
+def test_factor_solve_matches_sparse_solve_for_any_grouping(big):
+    from scipy.sparse.linalg import spsolve
+
+    from liplab.geometry.laplacian import cotangent_laplacian
+
+    rec = big["rec"]
+    L = cotangent_laplacian(rec.V_rest, rec.F, rec.n_vertices)
+    Lff = L[rec.free_ids][:, rec.free_ids].tocsc()
+    b = np.random.default_rng(4).normal(size=(rec.free_ids.size, 11))
+    x = rec._factor.solve(b)
+    np.testing.assert_allclose(x, spsolve(Lff, b), rtol=0, atol=1e-10 * np.abs(x).max())
+    for cols in ([0], [3, 4, 5], list(range(1, 10))):        # a column's solution ignores the others
+        np.testing.assert_array_equal(rec._factor.solve(b[:, cols]), x[:, cols])

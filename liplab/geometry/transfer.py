@@ -8,7 +8,7 @@ each triangle of frame f gets the target gradient
 and the corrected mesh minimizes ``sum_t a_t |grad_C0 X(t) - T(t)|^2`` (gradients and areas
 of ``C_0``) with the vertices outside the dilated mask pinned to ``C_f``. The normal
 equations are ``L X = G^T M T`` with ``L`` the cotangent Laplacian of ``C_0``: it depends
-on the template only, so it is factored once.
+on the template only, so it is factored once (SuperLU, symmetric mode).
 
 Only the tangential part of ``T`` enters the energy, and ``T grad phi_k`` expands in the
 frame's own edges: ``T(t) grad phi_k = G(t) (alpha_k e1_f + beta_k e2_f)`` with rest-only
@@ -18,9 +18,10 @@ the system is solved for the *displacement*
     L_ff (X - C_f)_free = D_f [(G - I) e1_f ; (G - I) e2_f]_mask,
 
 so an identity layer returns ``C_f`` bit-for-bit, pinned vertices equal ``C_f`` exactly, and
-rounding only touches the (small) correction. ``D`` is a sparse ``(V, 2 T_mask)`` matrix of
-area-weighted coefficients; a batch of B frames is one sparse product and one multi-RHS
-triangular solve.
+rounding only touches the (small) correction. ``D`` holds the area-weighted rest coefficients;
+the decode of ``G``, the edge mapping and the product with ``D`` are one fused compiled pass per
+frame (:mod:`liplab.geometry._fused`), and a batch of B frames is one multi-right-hand-side
+(3 B columns) solve.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import scipy.sparse as sp
 
 from liplab.errors import InputError, SolveError
 from liplab.geometry.gradients import (
-    _check_layer, _exp_soa, deformation_gradients, encode, identity_layer,
+    _check_layer, deformation_gradients, encode, identity_layer,
 )
 from liplab.geometry.laplacian import cotangent_laplacian
 from liplab.geometry.masks import as_mask, dilate_vertices, vertices_from_faces
@@ -41,42 +42,57 @@ __all__ = ["Reconstructor", "correction_layer"]
 
 
 class _Factor:
-    """Cholesky factor of an SPD sparse matrix: cholespy (CHOLMOD) if usable, else SuperLU."""
+    """Sparse factor of an SPD matrix for the compiled solves of :mod:`liplab.geometry._fused`.
+
+    SuperLU in symmetric mode (``MMD_AT_PLUS_A`` ordering, no pivoting: ``P A P^T = L U``, one
+    permutation; for an SPD matrix this is the Cholesky factor up to the diagonal scaling). The
+    factor is kept as plain CSC arrays because the triangular solves run in our own kernel: it
+    releases the GIL (so frame chunks solve on several cores), and each right-hand side goes
+    through the same operations however the right-hand sides are grouped, which makes a frame's
+    result independent of its batch (CHOLMOD's BLAS-3 solve changes the last bits with the number
+    of columns, measured). The solve of 3 x 100 frames is ~2x faster than cholespy's (one core).
+    """
+
+    backend = "splu"
 
     def __init__(self, A: sp.csr_matrix):
-        A = sp.csr_matrix(A)
+        from scipy.sparse.linalg import splu
+
+        A = sp.csc_matrix(A)
         A.sum_duplicates()
         A.sort_indices()
         self.n = A.shape[0]
-        self.backend = None
         try:
-            import cholespy
-
-            self._chol = cholespy.CholeskySolverD(
-                self.n, A.indptr.astype(np.int32), A.indices.astype(np.int32),
-                np.ascontiguousarray(A.data, dtype=np.float64), cholespy.MatrixType.CSR)
-            self.backend = "cholespy"
-        except ImportError:
-            pass
-        except ValueError as exc:  # "Matrix is not positive definite!"
-            raise SolveError(f"reconstruction system is not positive definite ({exc}); "
-                             "the template has degenerate triangles or an unpinned component") from None
-        if self.backend is None:
-            from scipy.sparse.linalg import splu
-
-            try:
-                self._lu = splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
-            except RuntimeError as exc:
-                raise SolveError(f"reconstruction system is singular ({exc})") from None
-            self.backend = "splu"
+            lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                      options=dict(SymmetricMode=True))
+        except RuntimeError as exc:
+            raise SolveError(f"reconstruction system is singular ({exc})") from None
+        if not np.array_equal(lu.perm_r, lu.perm_c):  # pragma: no cover - SymmetricMode, no pivoting
+            raise SolveError("reconstruction system: the symmetric factorization pivoted (not SPD?)")
+        U = lu.U.tocsc()
+        diag = U.diagonal()
+        if not (np.all(np.isfinite(diag)) and np.all(diag > 0)):
+            raise SolveError("reconstruction system is not positive definite; the template has degenerate "
+                             "triangles or an unpinned component")
+        Ls = sp.tril(lu.L, k=-1, format="csr")    # row-oriented substitution
+        Us = sp.triu(U, k=1, format="csr")
+        Ls.sort_indices()
+        Us.sort_indices()
+        i32 = lambda a: np.ascontiguousarray(a, dtype=np.int32)   # noqa: E731
+        f64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+        self.arrays = (i32(Ls.indptr), i32(Ls.indices), f64(Ls.data), i32(Us.indptr), i32(Us.indices),
+                       f64(Us.data), f64(1.0 / diag), np.ascontiguousarray(lu.perm_r, dtype=np.int64))
+        self.nnz = int(Ls.nnz + Us.nnz + self.n)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        b = np.ascontiguousarray(b, dtype=np.float64)
-        if self.backend == "cholespy":
-            x = np.empty_like(b)
-            self._chol.solve(b, x)
-            return x
-        return self._lu.solve(b)
+        """``A^-1 b`` for b (n,) or (n, k) (single-threaded; the reconstruction calls the kernel per chunk)."""
+        from liplab.geometry import _fused
+
+        b = np.asarray(b, dtype=np.float64)
+        b2 = np.ascontiguousarray(b.reshape(self.n, -1))
+        x = np.empty_like(b2)
+        _fused.lu_solve(*self.arrays, b2, x)
+        return x.reshape(b.shape)
 
 
 def _rest_coefficients(V0: np.ndarray, Fm: np.ndarray) -> np.ndarray:
@@ -130,12 +146,13 @@ class Reconstructor:
         that has free vertices (else :class:`SolveError` naming the component).
 
     precision : "float64" (default: reconstruction agrees with a float64 reference to ~1e-13 cm)
-        or "float32": the per-triangle layer application (not the solve) runs in float32, about
-        twice as fast for large batches; the *correction* then carries ~1e-7 relative rounding
-        (~1e-8 cm on a face), identity layers still return the input exactly.
+        or "float32": the mapped edge corrections are rounded to float32 before the solve (the
+        compiled layer application runs at the same speed in both precisions; the option is kept
+        for callers that ask for float32 behaviour): the *correction* then carries ~1e-7 relative
+        rounding (~1e-8 cm on a face), identity layers still return the input exactly.
 
     Attributes: ``free`` / ``pinned`` (n,) bool, ``mask`` (T,) bool, ``n_mask`` (= T_mask),
-    ``backend`` ("cholespy" or "splu").
+    ``backend`` ("splu": SuperLU's symmetric factor, solved by liplab's compiled kernel).
     """
 
     def __init__(self, V_rest, F, face_mask, *, pin_rings: int = 2, precision: str = "float64"):
@@ -172,22 +189,13 @@ class Reconstructor:
         Lff = L[self.free_ids][:, self.free_ids].tocsr()
         self._factor = _Factor(Lff)
         self.backend = self._factor.backend
-        # D: (n_free, 2 T_m); column 2t + j multiplies edge j of mask triangle t.
-        coef = _rest_coefficients(V0, self.Fm)                 # (T_m, 3, 2)
-        Tm = self.n_mask
+        # Per mask triangle: its vertices as indices of the free unknowns (mask vertices are all
+        # free) and the area-weighted rest coefficients of its two edges at each corner.
+        self._coef = np.ascontiguousarray(_rest_coefficients(V0, self.Fm))      # (T_m, 3, 2)
         remap = -np.ones(n, dtype=np.int64)
         remap[self.free_ids] = np.arange(self.free_ids.size)
-        rows = remap[self.Fm]                                   # (T_m, 3); mask vertices are all free
-        cols = 2 * np.arange(Tm)[:, None, None] + np.arange(2)[None, None, :]
-        rows_b = np.broadcast_to(rows[:, :, None], (Tm, 3, 2))
-        cols_b = np.broadcast_to(cols, (Tm, 3, 2))
-        self._D = sp.csr_matrix((coef.ravel(), (rows_b.ravel(), cols_b.ravel())),
-                                shape=(self.free_ids.size, 2 * Tm))
-        self._Dw = self._D.astype(self._dtype)
-        self._mask_vertex_ids = np.unique(self.Fm)
-        local = -np.ones(n, dtype=np.int64)
-        local[self._mask_vertex_ids] = np.arange(self._mask_vertex_ids.size)
-        self._Fm_local = local[self.Fm]
+        self._Fm_free = np.ascontiguousarray(remap[self.Fm])                   # (T_m, 3)
+        self._round32 = self._dtype == np.float32
         self._check_factor(Lff)
 
     def _check_factor(self, Lff) -> None:
@@ -214,12 +222,17 @@ class Reconstructor:
         C = as_vertices(C, name="frame C")
         if C.shape[-2] != self.n_vertices:
             raise InputError(f"frame C has {C.shape[-2]} vertices, the template has {self.n_vertices}")
-        y = _check_layer(layer, "reconstruct")
+        y = np.asarray(layer)
+        if y.dtype not in (np.float32, np.float64):
+            y = _check_layer(y, "reconstruct")
+        if y.shape[-1:] != (9,):
+            raise InputError(f"reconstruct: a correction layer must have shape (..., 9), got {y.shape}")
         if y.ndim not in (2, 3) or y.shape[-2] != self.n_mask:
             raise InputError(f"reconstruct: layer must be ({self.n_mask}, 9) or (B, {self.n_mask}, 9) "
                              f"for the {self.n_mask} mask triangles, got {y.shape}")
-        C3 = C[None] if C.ndim == 2 else C
-        y3 = y[None] if y.ndim == 2 else y
+        # C-contiguous for the compiled kernels (a broadcast view would compile a strided variant)
+        C3 = np.ascontiguousarray(C[None] if C.ndim == 2 else C)
+        y3 = np.ascontiguousarray(y[None] if y.ndim == 2 else y)
         A = None
         if pose is not None:
             P = np.asarray(pose, dtype=np.float64)
@@ -245,83 +258,69 @@ class Reconstructor:
         back, which is exactly "remove pose, reconstruct, re-apply pose" but never round-trips
         the pinned vertices.) Returns the shape of ``C`` (batched if any input is). Vertices
         outside the dilated mask equal ``C`` exactly; an identity layer returns ``C``.
+
+        A batch runs as contiguous frame chunks, one per core, each through compiled kernels
+        (:mod:`liplab.geometry._fused`): a fused pass per frame (decode, edge mapping, product with
+        ``D``), multi-right-hand-side triangular solves of a few frames at a time, the displacements
+        added. Each frame's output depends on that frame's inputs only: not on the other frames of
+        the batch, the thread count or the chunking (bitwise; tested).
         """
+        from liplab.geometry import _fused
+
         C3, y3, A, B, single = self._frames(C, layer, pose)
-        rhs = self._rhs(C3, y3, A, B)                              # (n_free, 3 * B), columns (xyz, frame)
-        nf = rhs.shape[0]
-        d = self._factor.solve(rhs).reshape(nf, 3, B)
-        if not np.isfinite(d.sum()):
+        posed = A is not None
+        A3 = np.ascontiguousarray(A, dtype=np.float64) if posed else _NO_POSE
+        Ainv = np.ascontiguousarray(np.linalg.inv(A3)) if posed else _NO_POSE   # world -> canonical (similarity)
+        cstep, ystep, astep = int(C3.shape[0] != 1), int(y3.shape[0] != 1), int(A3.shape[0] != 1)
+        X = np.empty((B, self.n_vertices, 3))
+
+        def run(ch):
+            return _fused.reconstruct_frames(C3, cstep, y3, ystep, Ainv, A3, astep, posed, self.Fm, self._Fm_free,
+                                             self._coef, self._round32, *self._factor.arrays, self.free_ids,
+                                             ch[0], ch[1], self._GROUP, X)
+
+        if not all(_map(run, _chunks(B))):
+            _check_layer(y3, "reconstruct")                           # InputError naming a NaN/Inf triangle
             raise SolveError("reconstruction produced non-finite vertices (layer values out of range?)")
-        if A is not None:  # canonical displacement -> world: d_w = A d_c (A = s R per frame)
-            Ab = np.broadcast_to(A, (B, 3, 3))
-            d = np.stack([Ab[:, i, 0] * d[:, 0] + Ab[:, i, 1] * d[:, 1] + Ab[:, i, 2] * d[:, 2] for i in range(3)],
-                         axis=1)
-        X = np.array(np.broadcast_to(C3, (B, *C3.shape[1:])), dtype=np.float64, copy=True)
-        X.transpose(1, 0, 2)[self.free_ids] += d.transpose(0, 2, 1)
         return X[0] if single else X
 
-    # Elements (triangles x frames) per block of the layer application: small enough for the
-    # temporaries to stay in cache, large enough to amortize numpy's per-call overhead.
-    _BLOCK = 16384
+    # Frames per group inside a chunk (right-hand sides, solve, displacements): 3 x 8 columns are
+    # three full solve passes of 8 lanes; the group's arrays stay in the L2/L3 cache.
+    _GROUP = 8
 
-    def _rhs(self, C3: np.ndarray, y3: np.ndarray, A, B: int) -> np.ndarray:
-        """``D_f [(G - I) e]`` for every frame, ``(n_free, 3 B)`` with columns ordered (xyz, frame).
 
-        Layout: every per-triangle scalar is a ``(triangles, B)`` array (frames innermost), so
-        the vertex gathers, the layer transposition and the writes into the right-hand-side
-        matrix all move contiguous runs of B values. Triangles are processed in cache-sized
-        blocks (in threads for large batches: numpy releases the GIL in its element-wise
-        loops); each block maps the two edges of its triangles through ``G = exp(r) S`` in
-        structure-of-arrays form (no 3x3 matrices formed). One sparse product with ``D``
-        at the end.
-        """
-        Tm = self.n_mask
-        Fl = self._Fm_local
-        mv = self._mask_vertex_ids
-        # Mask-triangle vertices of every frame, (3, n_m, B); in the canonical frame if posed.
-        Cm = C3[:, mv]
-        if C3.shape[0] != B:
-            Cm = np.broadcast_to(Cm, (B, *Cm.shape[1:]))
-        Cm = Cm.transpose(2, 1, 0)
-        if A is not None:
-            Ainv = np.broadcast_to(np.linalg.inv(A), (B, 3, 3))      # world -> canonical (similarity)
-            Cm = np.stack([Ainv[:, i, 0] * Cm[0] + Ainv[:, i, 1] * Cm[1] + Ainv[:, i, 2] * Cm[2]
-                           for i in range(3)]).astype(self._dtype, copy=False)
-        else:
-            Cm = np.ascontiguousarray(Cm, dtype=self._dtype)
-        M = np.empty((Tm, 2, 3, B), dtype=self._dtype)  # rows (t, j) match D's columns 2t + j
-        yb_all = y3 if y3.shape[0] == B else np.broadcast_to(y3, (B, *y3.shape[1:]))
-        tb = max(1, self._BLOCK // B)
-        blocks = [(t0, min(Tm, t0 + tb)) for t0 in range(0, Tm, tb)]
-
-        def work(block):
-            t0, t1 = block
-            f = Fl[t0:t1]
-            P0 = Cm[:, f[:, 0]]
-            E = (Cm[:, f[:, 1]] - P0, Cm[:, f[:, 2]] - P0)             # (3, tb, B) each
-            ys = np.ascontiguousarray(yb_all[:, t0:t1].transpose(2, 1, 0), dtype=self._dtype)  # (9, tb, B)
-            R = _exp_soa(ys[:3].reshape(3, -1)).reshape(9, t1 - t0, B)
-            s00, s01, s02, s11, s12, s22 = ys[3:]
-            for j, (ex, ey, ez) in enumerate(E):
-                w0 = s00 * ex + s01 * ey + s02 * ez
-                w1 = s01 * ex + s11 * ey + s12 * ez
-                w2 = s02 * ex + s12 * ey + s22 * ez
-                for c, ec in enumerate((ex, ey, ez)):
-                    M[t0:t1, j, c] = R[3 * c] * w0 + R[3 * c + 1] * w1 + R[3 * c + 2] * w2 - ec
-
-        if len(blocks) > 2 and B * Tm >= 8 * self._BLOCK and _n_threads() > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(max_workers=_n_threads()) as ex:
-                list(ex.map(work, blocks))
-        else:
-            for blk in blocks:
-                work(blk)
-        return np.asarray(self._Dw @ M.reshape(2 * Tm, 3 * B), dtype=np.float64)
+# one 3x3 placeholder for "no pose" (the kernels read it only when posed)
+_NO_POSE = np.eye(3)[None]
+_POOL = None
 
 
 def _n_threads() -> int:
+    """Threads for the per-frame kernels: ``LIPLAB_NUM_THREADS`` if set (Dask workers set 1), else
+    the cores this process may run on (at most 4)."""
     import os
 
+    env = os.environ.get("LIPLAB_NUM_THREADS", "").strip()
+    if env.isdigit() and int(env) >= 1:
+        return int(env)
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, min(4, n))
+
+
+def _chunks(B: int) -> list[tuple[int, int]]:
+    """Contiguous frame ranges, one per thread (results do not depend on the split)."""
+    k = max(1, min(_n_threads(), B))
+    edges = np.linspace(0, B, k + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def _map(fn, chunks):
+    """``map(fn, chunks)``, on a shared thread pool when there is more than one chunk (the kernels
+    release the GIL)."""
+    global _POOL
+    if len(chunks) == 1:
+        return [fn(chunks[0])]
+    from concurrent.futures import ThreadPoolExecutor
+
+    if _POOL is None or _POOL._max_workers < len(chunks):
+        _POOL = ThreadPoolExecutor(max_workers=len(chunks), thread_name_prefix="liplab-reconstruct")
+    return list(_POOL.map(fn, chunks))
