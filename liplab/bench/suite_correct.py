@@ -1,13 +1,21 @@
 """`liplab bench correct`: full correction at paper scale (features → layer → reconstructed mesh).
 
 Paper scale: T = 10,000 mask triangles (V ≈ 10,000), N = 330 RBF prototypes, M = 53 features
-(33 PCA coefficients + 20 contour distances measured in 640×480 likelihood maps). The reference
-is a straightforward per-frame implementation: the same features frame by frame, the RBF output
-by an explicit per-frame Gaussian design and product, per-triangle scipy decoding, and an
-``spsolve`` of the unfactorized Poisson system (timed on a few frames).
+(33 PCA coefficients + 20 contour distances measured in 640×480 likelihood maps), 100-frame
+batches. The reference is a straightforward per-frame implementation: the same features frame by
+frame, the RBF output by an explicit per-frame Gaussian design and product, per-triangle scipy
+decoding, and an ``spsolve`` of the unfactorized Poisson system (timed on a few frames).
+
+Besides the figures the suite reports where the time goes (features / RBF / decode / solve, each
+on one thread) and the limits that bound them on this machine: the RBF product's FLOP rate
+(measured: single-threaded sgemm, the same product) and the memory bandwidth that bounds the RBF
+of a single frame (its 119 MB weight matrix is read once per call).
 """
 
 from __future__ import annotations
+
+import os
+import time
 
 import numpy as np
 
@@ -44,12 +52,55 @@ def _problem(quick: bool):
     return prob, pca, samples, cam, maps
 
 
+def correct_stream(batches, features, predict, reconstruct):
+    """Correct a sequence of frame batches, overlapping the RBF product of one batch with the
+    features of the next and the reconstruction of the previous one (two threads).
+
+    ``features(C) -> X``, ``predict(X) -> layer``, ``reconstruct(C, layer) -> mesh`` are called on
+    exactly the batches the sequential loop ``[reconstruct(C, predict(features(C))) for C in
+    batches]`` uses, so the results are bitwise identical to it; only the order in time changes.
+    The RBF product (one BLAS call that releases the GIL) runs on a worker thread while the main
+    thread runs the features and the reconstruction (whose kernels also release the GIL).
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    batches = list(batches)
+    out = [None] * len(batches)
+    if not batches:
+        return out
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="liplab-rbf") as pool:
+        fut = pool.submit(predict, features(batches[0]))
+        for k, C in enumerate(batches):
+            X_next = features(batches[k + 1]) if k + 1 < len(batches) else None
+            layer = fut.result()
+            if X_next is not None:
+                fut = pool.submit(predict, X_next)
+            out[k] = reconstruct(C, layer)
+    return out
+
+
+def _bandwidth(W: np.ndarray, threads: int) -> float:
+    """Streaming read bandwidth (bytes/s) over ``W``, split in ``threads`` contiguous parts (numpy's
+    reduction releases the GIL)."""
+    parts = np.array_split(W.reshape(-1), threads)
+    if threads == 1:
+        t = best_time(lambda: parts[0].sum(), repeat=5)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as ex:
+            t = best_time(lambda: list(ex.map(np.sum, parts)), repeat=5)
+    return W.nbytes / t
+
+
 def run(quick: bool = False) -> Section:
     from liplab.features import contour_distances
-    from liplab.geometry import Reconstructor, deformation_gradients
+    from liplab.geometry import Reconstructor, _fused
     from liplab.geometry.masks import dilate_vertices, vertices_from_faces
+    from liplab.geometry.transfer import _NO_POSE, _n_threads
     from liplab.regress import RBFNetwork
 
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     prob, pca, samples, cam, maps = _problem(quick)
     V, F, mask, H = prob["V"], prob["F"], prob["mask"], prob["H"]
     n = len(H)
@@ -71,13 +122,63 @@ def run(quick: bool = False) -> Section:
         Xd, _, _ = contour_distances(C, cam, maps[:len(C)], maps[:len(C)], samples, landmarks[:len(C)])
         return np.concatenate([Xp, Xd], axis=1)
 
-    def correct(C):
-        X = features(C)
-        layer = reg.predict(X).reshape(len(C), T, 9)
-        return rec.reconstruct(C, layer)
+    def predict(X):
+        return reg.predict(X).reshape(len(X), T, 9)
 
-    batched = best_time(lambda: correct(H), repeat=2)
-    single = best_time(lambda: correct(H[:1]), repeat=5)
+    def correct(C):
+        return rec.reconstruct(C, predict(features(C)))
+
+    # a stream of K distinct 100-frame batches (the main job corrects takes batch by batch)
+    K = 3 if quick else 6
+    batches = [H + 1e-3 * k for k in range(K)]
+    seq = [correct(C) for C in batches]
+    stream_out = correct_stream(batches, features, predict, rec.reconstruct)
+    stream_equal = all(np.array_equal(a, b) for a, b in zip(seq, stream_out))
+
+    # Interleaved repeats (best of R each): the machine is shared, the best run is the least disturbed.
+    R = 2 if quick else 5
+    t_batch = t_stream = t_single = float("inf")
+    for _ in range(R):
+        t_batch = min(t_batch, best_time(lambda: correct(H), repeat=1))
+        t_stream = min(t_stream, best_time(lambda: correct_stream(batches, features, predict, rec.reconstruct),
+                                           repeat=1) / K)
+        t_single = min(t_single, best_time(lambda: correct(H[:1]), repeat=3))
+
+    # Split, every stage on one thread (CPU time per frame).
+    X = features(H)
+    Y = predict(X)
+    C3 = np.ascontiguousarray(H)
+    nf = rec.free_ids.size
+    rhs = np.empty((nf, 3 * n))
+    acc = np.empty((nf, 3))
+    dec_args = (C3, 1, Y, 1, _NO_POSE, 0, False, rec.Fm, rec._Fm_free, rec._coef, False, 0, n, rhs, acc)
+    _fused.rhs_frames(*dec_args)
+    sol = np.empty_like(rhs)
+    Xout = np.empty((n, len(V), 3))
+    reps = 2 if quick else 5
+    t_feat = best_time(lambda: features(H), repeat=reps)
+    t_rbf = best_time(lambda: predict(X), repeat=reps)
+    t_dec = best_time(lambda: _fused.rhs_frames(*dec_args), repeat=reps)
+    t_solve = best_time(lambda: _fused.lu_solve(*rec._factor.arrays, rhs, sol), repeat=reps)
+    t_add = best_time(lambda: _fused.add_displacements(C3, 1, sol, _NO_POSE, 0, False, rec.free_ids, 0, n, Xout),
+                      repeat=reps)
+    t_rec = best_time(lambda: rec.reconstruct(H, Y), repeat=reps)
+    t_rbf1 = best_time(lambda: predict(X[:1]), repeat=reps)
+    t_feat1 = best_time(lambda: features(H[:1]), repeat=reps)
+    t_rec1 = best_time(lambda: rec.reconstruct(H[0], Y[0]), repeat=reps, number=3)
+    cpu_frame = (t_feat + t_rbf + t_dec + t_solve + t_add) / n
+
+    # Limits: the RBF product is 2 N D flops per frame, at the rate this machine's single-threaded
+    # sgemm reaches on it; a single frame reads the whole N x D weight matrix once.
+    rbf_flops = 2.0 * N * D
+    gemm_rate = rbf_flops * n / t_rbf
+    w_bytes = reg.weights_.nbytes
+    bw1, bw2 = _bandwidth(reg.weights_, 1), _bandwidth(reg.weights_, 2)
+    ncores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    limit_flop = ncores * gemm_rate / rbf_flops        # frames/s if every core ran the RBF at sgemm speed
+    limit_cpu = ncores / cpu_frame                     # frames/s if the measured stages split perfectly
+    dec_flops = 200.0 * T                              # ~200 flops per triangle (decode, 2 edges, scatter)
+    solve_flops = 3 * 2.0 * (rec._factor.nnz - nf)     # 3 columns x 2 flops per factor entry
 
     # straightforward reference: frame by frame, explicit design, per-triangle decode, spsolve
     from liplab.bench.suite_geometry import reference_reconstruct
@@ -94,21 +195,62 @@ def run(quick: bool = False) -> Section:
 
     k = 2 if quick else 3
     ref = best_time(lambda: [reference(H[i]) for i in range(k)], repeat=1) / k
-    # agreement with the reference on one frame
+    # agreement with the reference: one frame, and the batched result on a few frames
     diff = float(np.abs(reference(H[0]) - correct(H[:1])[0]).max())
-    fps = n / batched
-    return Section(NAME, f"Correction at paper scale (T = {T:,} mask triangles, N = {N} prototypes, M = {M}, "
-                         f"{n} frames)", rows=[
-        Row("full correction, batched", fps, "frames/s", reference=1.0 / ref, target="≥ 200 frames/s",
-            passed=None if quick else fps >= 200),
-        Row("full correction, one frame", single * 1e3, "ms/frame", reference=ref * 1e3, target="≤ 20 ms",
-            passed=None if quick else single * 1e3 <= 20),
-    ], notes=[
+    Xb = seq[0]
+    diff_b = max(float(np.abs(reference_reconstruct(V, F, mask, pinned, H[i], Y[i]) - Xb[i]).max())
+                 for i in (0, n // 2, n - 1))
+    load_after = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+
+    fps, fps_stream = n / t_batch, n / t_stream
+    ms = lambda t: t * 1e3 / n   # noqa: E731  (batch time -> ms per frame)
+    sec = Section(NAME, f"Correction at paper scale (T = {T:,} mask triangles, N = {N} prototypes, M = {M}, "
+                        f"{n}-frame batches)")
+    sec.rows += [
+        Row(f"full correction, stream of {n}-frame batches (RBF of one batch overlapped with features + "
+            "reconstruction of its neighbours)", fps_stream, "frames/s", reference=1.0 / ref,
+            target="≥ 1,000 frames/s", passed=None if quick else fps_stream >= 1000),
+        Row(f"full correction, one {n}-frame batch (features → RBF → reconstruction)", fps, "frames/s",
+            reference=1.0 / ref, target="≥ 1,000 frames/s", passed=None if quick else fps >= 1000),
+        Row("full correction, one frame", t_single * 1e3, "ms/frame", reference=ref * 1e3, target="≤ 3 ms",
+            passed=None if quick else t_single * 1e3 <= 3),
+        Row("  split, one thread each: features (33 PCA + 20 contour distances)", ms(t_feat), "ms/frame"),
+        Row(f"  split: RBF layer ({N} × {D:,} sgemm, 1 BLAS thread)", ms(t_rbf), "ms/frame"),
+        Row("  split: decode + edge mapping + D product (fused kernel)", ms(t_dec), "ms/frame"),
+        Row(f"  split: triangular solves ({nf:,} unknowns × 3 columns)", ms(t_solve), "ms/frame"),
+        Row("  split: displacements added to the frame", ms(t_add), "ms/frame"),
+        Row(f"  reconstruction as called ({_n_threads()} threads over frame chunks)", ms(t_rec), "ms/frame"),
+        Row("  one frame: features / RBF / reconstruction", t_feat1 * 1e3, "ms"),
+        Row("    RBF of one frame (reads the whole weight matrix)", t_rbf1 * 1e3, "ms"),
+        Row("    reconstruction of one frame", t_rec1 * 1e3, "ms"),
+    ]
+    sec.notes += [
+        f"Limits on this machine ({ncores} cores): the RBF product is {rbf_flops / 1e6:.1f} MFLOP per frame and "
+        f"runs at {gemm_rate / 1e9:.0f} GFLOP/s on one core (measured, single-threaded sgemm: the practical "
+        f"FLOP peak of a core) → FLOP limit {limit_flop:,.0f} frames/s for the RBF alone on {ncores} cores. "
+        f"The other stages are not FLOP-bound (decode ≈ {dec_flops / 1e6:.1f} MFLOP/frame, solve "
+        f"{solve_flops / 1e6:.1f} MFLOP/frame, scalar code; features: gathers and image lookups): "
+        f"with all stages at their one-thread speed the whole correction costs {cpu_frame * 1e3:.2f} ms CPU "
+        f"per frame → {limit_cpu:,.0f} frames/s if split perfectly over {ncores} cores.",
+        f"Single frame: the RBF reads its {w_bytes / 1e6:.0f} MB weight matrix once per call; streaming "
+        f"bandwidth measured here {bw1 / 1e9:.1f} GB/s on one thread, {bw2 / 1e9:.1f} GB/s on two → at least "
+        f"{w_bytes / max(bw1, bw2) * 1e3:.1f} ms per single frame for the RBF alone (it took "
+        f"{t_rbf1 * 1e3:.1f} ms, i.e. {w_bytes / t_rbf1 / 1e9:.1f} GB/s).",
         "Features: 33 PCA coefficients + 20 contour distances searched in 640×480 likelihood maps; layer: RBF "
-        f"network prediction of {D:,} outputs; reconstruction: prefactored Poisson solve with pose-free canonical "
-        "frames (the pose is a rigid product outside the timed loop).",
+        f"network prediction of {D:,} outputs; reconstruction: compiled per-frame kernels (decode, edge "
+        "mapping and product with D fused; SuperLU's symmetric factor, 8-lane triangular solves) on frame "
+        "chunks over the cores, pose-free canonical frames (the pose is a rigid product outside the timed loop).",
+        f"Stream: {K} distinct batches, `correct_stream` (this suite) overlaps the RBF product of batch k "
+        "(one BLAS call, GIL released) with the features of batch k+1 and the reconstruction of batch k-1; "
+        f"its meshes are bitwise identical to the sequential loop: {'yes' if stream_equal else '**no**'}. "
+        "The product's `correct_take` (liplab.correction) runs the stages one after the other.",
         f"Reference: per-frame features, explicit Gaussian design, per-triangle scipy decode and `spsolve` of the "
-        f"unfactorized system, mean of {k} frames; max deviation from liplab {diff:.2e} cm.",
+        f"unfactorized system, mean of {k} frames; max deviation from liplab {diff:.2e} cm (one frame), "
+        f"{diff_b:.2e} cm (reconstruction of the batched layers, 3 frames of the batch, against `spsolve`).",
+        f"Best of {R} interleaved runs (batch, stream, single frame); 1-minute load average {load_before:.2f} "
+        f"before, {load_after:.2f} after (anything above ~0.5 means other processes shared the {ncores} cores "
+        "and every figure above is pessimistic).",
         "Training with the λ/σ sweep at this scale: see the `regress` section (3,300 frames, 5 σ × 8 λ).",
         "The paper needed 5 s per frame for this step.",
-    ])
+    ]
+    return sec

@@ -23,19 +23,25 @@ import numpy as np
 _JIT = dict(nogil=True, cache=True, fastmath=False, error_model="numpy", boundscheck=False)
 
 # Half-angle Rodrigues (see liplab.geometry.gradients._exp_soa): h = sin(th/2)/th, c = cos(th/2).
-# Below th^2 = 1/16 the Taylor series of h in u = th^2/4, truncated after u^5, is exact to
-# rounding (next term u^6/13! < 1e-19); above it, sin and cos directly.
+# Below th^2 = 1/16 both come from their Taylor series in u = th^2/4, truncated after u^5 (next
+# terms below 1e-19 relative: exact to rounding), evaluated by Estrin's scheme: the decode is
+# latency-bound, and Estrin's dependency chain is 3 multiply-adds deep instead of Horner's 6 (and
+# no square root). Above th^2 = 1/16, sin and cos directly.
 _SERIES_MAX_TH2 = 0.0625
-# h = sum_k (-1)^k u^k / (2 (2k+1)!), k = 0..5 (multiplications only: a division costs ~15 cycles)
-_H0, _H1, _H2, _H3, _H4, _H5 = (0.5 * (-1.0) ** k / math.factorial(2 * k + 1) for k in range(6))
+_H = tuple(0.5 * (-1.0) ** k / math.factorial(2 * k + 1) for k in range(6))
+_C = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(6))
+_H0, _H1, _H2, _H3, _H4, _H5 = _H
+_C0, _C1, _C2, _C3, _C4, _C5 = _C
 
 
 @numba.njit(**_JIT)
 def _half_angle(th2):
     if th2 < _SERIES_MAX_TH2:
         u = 0.25 * th2
-        h = _H0 + u * (_H1 + u * (_H2 + u * (_H3 + u * (_H4 + u * _H5))))
-        c = math.sqrt(max(1.0 - h * h * th2, 0.0))
+        u2 = u * u
+        u4 = u2 * u2
+        h = (_H0 + _H1 * u) + u2 * (_H2 + _H3 * u) + u4 * (_H4 + _H5 * u)
+        c = (_C0 + _C1 * u) + u2 * (_C2 + _C3 * u) + u4 * (_C4 + _C5 * u)
         return h, c
     th = math.sqrt(th2)
     return math.sin(0.5 * th) / th, math.cos(0.5 * th)
@@ -149,9 +155,74 @@ def add_displacements(C, cstep, d, A, astep, posed, free_ids, b0, b1, X):
 
 
 # Right-hand-side columns per triangular-solve pass: one cache line per row, the row's 8 running
-# sums in registers. (Numba leaves LLVM's SLP vectorizer off, so this is scalar code: measured
-# 2.8 ns per factor entry and pass, the same per column with 16 lanes, slower with 4.)
+# sums in registers; a tail of at most 4 columns (one frame has 3) takes the 4-column variant,
+# which costs half as much. Numba leaves LLVM's SLP vectorizer off, so this is scalar code
+# (measured 2.8 ns per factor entry and 8-column pass; per column the same with 16 columns).
+# Both variants do the same operations per column in the same order: a column's result does not
+# depend on the variant.
 LANES = 8
+
+
+@numba.njit(**_JIT)
+def _substitute8(Lp, Li, Lx, Up, Ui, Ux, inv_diag, w):
+    """Forward then backward substitution on the 8 columns of w (n, 8), rows held in registers."""
+    n = w.shape[0]
+    for i in range(n):                      # forward: L y = P b
+        a0, a1, a2, a3, a4, a5, a6, a7 = w[i, 0], w[i, 1], w[i, 2], w[i, 3], w[i, 4], w[i, 5], w[i, 6], w[i, 7]
+        for p in range(Lp[i], Lp[i + 1]):
+            j = Li[p]
+            l = Lx[p]
+            a0 -= l * w[j, 0]
+            a1 -= l * w[j, 1]
+            a2 -= l * w[j, 2]
+            a3 -= l * w[j, 3]
+            a4 -= l * w[j, 4]
+            a5 -= l * w[j, 5]
+            a6 -= l * w[j, 6]
+            a7 -= l * w[j, 7]
+        w[i, 0], w[i, 1], w[i, 2], w[i, 3], w[i, 4], w[i, 5], w[i, 6], w[i, 7] = a0, a1, a2, a3, a4, a5, a6, a7
+    for i in range(n - 1, -1, -1):          # backward: U z = y
+        a0, a1, a2, a3, a4, a5, a6, a7 = w[i, 0], w[i, 1], w[i, 2], w[i, 3], w[i, 4], w[i, 5], w[i, 6], w[i, 7]
+        for p in range(Up[i], Up[i + 1]):
+            j = Ui[p]
+            u = Ux[p]
+            a0 -= u * w[j, 0]
+            a1 -= u * w[j, 1]
+            a2 -= u * w[j, 2]
+            a3 -= u * w[j, 3]
+            a4 -= u * w[j, 4]
+            a5 -= u * w[j, 5]
+            a6 -= u * w[j, 6]
+            a7 -= u * w[j, 7]
+        d = inv_diag[i]
+        w[i, 0], w[i, 1], w[i, 2], w[i, 3], w[i, 4], w[i, 5], w[i, 6], w[i, 7] = a0 * d, a1 * d, a2 * d, a3 * d, a4 * d, a5 * d, a6 * d, a7 * d
+
+
+@numba.njit(**_JIT)
+def _substitute4(Lp, Li, Lx, Up, Ui, Ux, inv_diag, w):
+    """Forward then backward substitution on the 4 columns of w (n, 4), rows held in registers."""
+    n = w.shape[0]
+    for i in range(n):                      # forward: L y = P b
+        a0, a1, a2, a3 = w[i, 0], w[i, 1], w[i, 2], w[i, 3]
+        for p in range(Lp[i], Lp[i + 1]):
+            j = Li[p]
+            l = Lx[p]
+            a0 -= l * w[j, 0]
+            a1 -= l * w[j, 1]
+            a2 -= l * w[j, 2]
+            a3 -= l * w[j, 3]
+        w[i, 0], w[i, 1], w[i, 2], w[i, 3] = a0, a1, a2, a3
+    for i in range(n - 1, -1, -1):          # backward: U z = y
+        a0, a1, a2, a3 = w[i, 0], w[i, 1], w[i, 2], w[i, 3]
+        for p in range(Up[i], Up[i + 1]):
+            j = Ui[p]
+            u = Ux[p]
+            a0 -= u * w[j, 0]
+            a1 -= u * w[j, 1]
+            a2 -= u * w[j, 2]
+            a3 -= u * w[j, 3]
+        d = inv_diag[i]
+        w[i, 0], w[i, 1], w[i, 2], w[i, 3] = a0 * d, a1 * d, a2 * d, a3 * d
 
 
 @numba.njit(**_JIT)
@@ -160,51 +231,30 @@ def lu_solve(Lp, Li, Lx, Up, Ui, Ux, inv_diag, perm, b, x):
 
     L: strictly lower part of the unit lower factor, CSR (Lp, Li, Lx); U: strictly upper part of
     the upper factor, CSR; inv_diag = 1 / diag(U); perm: P as ``(P b)[perm[i]] = b[i]``. Row-oriented
-    substitution on blocks of :data:`LANES` columns. Each column goes through the same operations
-    in the same order whatever m is, however the columns are grouped and whatever the other
-    columns hold (lanes never mix; zero padding), so a right-hand side's solution does not depend
-    on the others.
+    substitution on blocks of :data:`LANES` (or 4) columns. Each column goes through the same
+    operations in the same order whatever m is, however the columns are grouped and whatever the
+    other columns hold (lanes never mix; zero padding), so a right-hand side's solution does not
+    depend on the others.
     """
     n, m = b.shape
-    w = np.zeros((n, LANES))
-    for c0 in range(0, m, LANES):
-        c1 = min(m, c0 + LANES)
+    w8 = np.empty((n, LANES))
+    w4 = np.empty((n, 4))
+    c0 = 0
+    while c0 < m:
+        k = min(LANES, m - c0)
+        w = w4 if k <= 4 else w8
         w[:, :] = 0.0
         for i in range(n):
-            for q in range(c1 - c0):
+            for q in range(k):
                 w[perm[i], q] = b[i, c0 + q]
-        for i in range(n):                      # forward: L y = P b
-            a0, a1, a2, a3, a4, a5, a6, a7 = w[i, 0], w[i, 1], w[i, 2], w[i, 3], w[i, 4], w[i, 5], w[i, 6], w[i, 7]
-            for p in range(Lp[i], Lp[i + 1]):
-                j = Li[p]
-                l = Lx[p]
-                a0 -= l * w[j, 0]
-                a1 -= l * w[j, 1]
-                a2 -= l * w[j, 2]
-                a3 -= l * w[j, 3]
-                a4 -= l * w[j, 4]
-                a5 -= l * w[j, 5]
-                a6 -= l * w[j, 6]
-                a7 -= l * w[j, 7]
-            w[i, 0], w[i, 1], w[i, 2], w[i, 3], w[i, 4], w[i, 5], w[i, 6], w[i, 7] = a0, a1, a2, a3, a4, a5, a6, a7
-        for i in range(n - 1, -1, -1):          # backward: U z = y
-            a0, a1, a2, a3, a4, a5, a6, a7 = w[i, 0], w[i, 1], w[i, 2], w[i, 3], w[i, 4], w[i, 5], w[i, 6], w[i, 7]
-            for p in range(Up[i], Up[i + 1]):
-                j = Ui[p]
-                u = Ux[p]
-                a0 -= u * w[j, 0]
-                a1 -= u * w[j, 1]
-                a2 -= u * w[j, 2]
-                a3 -= u * w[j, 3]
-                a4 -= u * w[j, 4]
-                a5 -= u * w[j, 5]
-                a6 -= u * w[j, 6]
-                a7 -= u * w[j, 7]
-            d = inv_diag[i]
-            w[i, 0], w[i, 1], w[i, 2], w[i, 3], w[i, 4], w[i, 5], w[i, 6], w[i, 7] = a0 * d, a1 * d, a2 * d, a3 * d, a4 * d, a5 * d, a6 * d, a7 * d
-        for i in range(n):                      # x = P^T z
-            for q in range(c1 - c0):
+        if k <= 4:
+            _substitute4(Lp, Li, Lx, Up, Ui, Ux, inv_diag, w)
+        else:
+            _substitute8(Lp, Li, Lx, Up, Ui, Ux, inv_diag, w)
+        for i in range(n):                  # x = P^T z
+            for q in range(k):
                 x[i, c0 + q] = w[perm[i], q]
+        c0 += k
 
 
 @numba.njit(**_JIT)
