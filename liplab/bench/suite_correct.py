@@ -80,16 +80,18 @@ def correct_stream(batches, features, predict, reconstruct):
 
 
 def _bandwidth(W: np.ndarray, threads: int) -> float:
-    """Streaming read bandwidth (bytes/s) over ``W``, split in ``threads`` contiguous parts (numpy's
-    reduction releases the GIL)."""
-    parts = np.array_split(W.reshape(-1), threads)
+    """Read bandwidth (bytes/s) of a one-row product with ``W`` (the single-frame RBF's access
+    pattern: each weight read once), split over ``threads`` column blocks (the BLAS call releases the
+    GIL). A probe only: its bits are not used."""
+    x = np.ones((1, W.shape[0]), W.dtype)
+    blocks = [np.ascontiguousarray(b) for b in np.array_split(W, threads, axis=1)]
     if threads == 1:
-        t = best_time(lambda: parts[0].sum(), repeat=5)
+        t = best_time(lambda: x @ blocks[0], repeat=7)
     else:
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(threads) as ex:
-            t = best_time(lambda: list(ex.map(np.sum, parts)), repeat=5)
+            t = best_time(lambda: list(ex.map(lambda b: x @ b, blocks)), repeat=7)
     return W.nbytes / t
 
 
@@ -232,10 +234,10 @@ def run(quick: bool = False) -> Section:
         f"{solve_flops / 1e6:.1f} MFLOP/frame, scalar code; features: gathers and image lookups): "
         f"with all stages at their one-thread speed the whole correction costs {cpu_frame * 1e3:.2f} ms CPU "
         f"per frame → {limit_cpu:,.0f} frames/s if split perfectly over {ncores} cores.",
-        f"Single frame: the RBF reads its {w_bytes / 1e6:.0f} MB weight matrix once per call; streaming "
-        f"bandwidth measured here {bw1 / 1e9:.1f} GB/s on one thread, {bw2 / 1e9:.1f} GB/s on two → at least "
-        f"{w_bytes / max(bw1, bw2) * 1e3:.1f} ms per single frame for the RBF alone (it took "
-        f"{t_rbf1 * 1e3:.1f} ms, i.e. {w_bytes / t_rbf1 / 1e9:.1f} GB/s).",
+        f"Single frame: the RBF reads its {w_bytes / 1e6:.0f} MB weight matrix once per call (bandwidth-bound): "
+        f"{bw1 / 1e9:.1f} GB/s measured on one thread, {bw2 / 1e9:.1f} GB/s with the product split over two → "
+        f"the RBF alone needs ≥ {w_bytes / bw1 * 1e3:.1f} ms per single frame on one core, "
+        f"≥ {w_bytes / bw2 * 1e3:.1f} ms on two (the 3 ms target leaves < 2 ms for it).",
         "Features: 33 PCA coefficients + 20 contour distances searched in 640×480 likelihood maps; layer: RBF "
         f"network prediction of {D:,} outputs; reconstruction: compiled per-frame kernels (decode, edge "
         "mapping and product with D fused; SuperLU's symmetric factor, 8-lane triangular solves) on frame "

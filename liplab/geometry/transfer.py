@@ -315,12 +315,13 @@ def _chunks(B: int) -> list[tuple[int, int]]:
 
 def _map(fn, chunks):
     """``map(fn, chunks)``, on a shared thread pool when there is more than one chunk (the kernels
-    release the GIL)."""
+    release the GIL). The pool is remade in a forked child (its threads do not survive a fork)."""
     global _POOL
     if len(chunks) == 1:
         return [fn(chunks[0])]
+    import os
     from concurrent.futures import ThreadPoolExecutor
 
-    if _POOL is None or _POOL._max_workers < len(chunks):
-        _POOL = ThreadPoolExecutor(max_workers=len(chunks), thread_name_prefix="liplab-reconstruct")
-    return list(_POOL.map(fn, chunks))
+    if _POOL is None or _POOL[0] != os.getpid() or _POOL[1]._max_workers < len(chunks):
+        _POOL = (os.getpid(), ThreadPoolExecutor(max_workers=len(chunks), thread_name_prefix="liplab-reconstruct"))
+    return list(_POOL[1].map(fn, chunks))
