@@ -12,6 +12,10 @@ shadows (9 jittered shadow rays per pixel) and per-pixel ambient occlusion (4 ra
 
 from __future__ import annotations
 
+import os
+import threading
+import time
+
 import numpy as np
 
 from liplab.bench import Row, Section, best_time
@@ -111,6 +115,8 @@ def run(quick: bool) -> Section:
     # stage breakdown (build is forced by a one-ray query)
     import open3d as o3d
 
+    import liplab.synth.render as R
+
     one = o3d.core.Tensor(np.array([[0, 0, 100, 0, 0, -1]], np.float32))
 
     def build():
@@ -119,6 +125,12 @@ def run(quick: bool) -> Section:
         return s
 
     t_build = best_time(build, repeat=repeat)
+
+    def build1():
+        s = build_scene(mesh, 1)
+        s.cast_rays(one, nthreads=1)
+
+    t_build1 = best_time(build1, repeat=repeat)
     scene = build()
     t_rast = best_time(lambda: rasterize(mesh, cam, scene=scene), repeat=repeat)
     frags = rasterize(mesh, cam, scene=scene)
@@ -127,6 +139,56 @@ def run(quick: bool) -> Section:
     t_comp = best_time(lambda: compose(frags, _albedo(frags, tat, None), terms, L, rng=np.random.default_rng(0),
                                        **sensor), repeat=repeat)
     t_cont = best_time(lambda: contours_from_labels(res.labels), repeat=repeat)
+
+    # Where a frame's time goes: the Open3D calls (BVH build, primary rays, shadow and AO occlusion
+    # rays), timed inside the renderer itself, versus everything else (numpy). Best of `repeat` frames.
+    calls = {"cast": [], "occluded": []}
+    orig_cast, orig_occ = R._cast, R._occluded
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            out = fn(*a, **k)
+            calls[name].append(time.perf_counter() - t0)
+            return out
+        return wrapper
+
+    best = None
+    try:
+        R._cast, R._occluded = timed("cast", orig_cast), timed("occluded", orig_occ)
+        for _ in range(repeat):
+            for v in calls.values():
+                v.clear()
+            t0 = time.perf_counter()
+            ours()
+            total = time.perf_counter() - t0
+            o3d_t = sum(calls["cast"]) + sum(calls["occluded"])   # the first cast includes the BVH build
+            if best is None or total < best[0]:
+                best = (total, o3d_t, calls["cast"][0], list(calls["occluded"]))
+    finally:
+        R._cast, R._occluded = orig_cast, orig_occ
+    f_total, f_o3d, f_cast, f_occ = best
+
+    # Does Open3D release the GIL while it builds? A pure-Python thread records how long it was stalled.
+    stamps, stop = [], threading.Event()
+
+    def ticker():
+        while not stop.is_set():
+            stamps.append(time.perf_counter())
+
+    th = threading.Thread(target=ticker, daemon=True)
+    th.start()
+    time.sleep(0.02)
+    t0 = time.perf_counter()
+    build()
+    t1 = time.perf_counter()
+    time.sleep(0.01)
+    stop.set()
+    th.join()
+    st = np.array(stamps)
+    inside = st[(st > t0) & (st < t1)]
+    gil_gap = float(np.diff(np.concatenate([[t0], inside, [t1]])).max())
+    numpy_t = f_total - f_o3d
 
     # one frame seen by the 11 studio cameras, sharing the BVH and the per-vertex AO
     rig = studio_rig((0.0, 0.0, 5.0), distance=60.0)
@@ -141,6 +203,9 @@ def run(quick: bool) -> Section:
 
     T = len(mesh.F)
     hits = res.fragments.count
+    ncores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    floor = f_o3d + numpy_t / ncores
     sec = Section(NAME, "Renderer (synthetic capture world)")
     sec.rows += [
         Row(f"render 640×480, {T:,} tris, {hits:,} px covered (shadows+AO+noise)", t_ours * 1e3, "ms",
@@ -150,14 +215,27 @@ def run(quick: bool) -> Section:
         Row("  of which: primary rays + fragment attributes", t_rast * 1e3, "ms"),
         Row("  of which: shadow rays, vertex AO, SH + specular", t_light * 1e3, "ms"),
         Row("  of which: albedo, blur, noise, sRGB", t_comp * 1e3, "ms"),
+        Row("  inside one render call: Open3D (build + primary cast, shadow + AO occlusion casts)", f_o3d * 1e3,
+            "ms"),
+        Row("    of which the first cast (BVH build + primary rays)", f_cast * 1e3, "ms"),
+        Row("    of which the occlusion casts (shadows, AO)", sum(f_occ) * 1e3, "ms"),
+        Row("  inside one render call: everything else (numpy, OpenCV)", numpy_t * 1e3, "ms"),
         Row("contours_from_labels (outer + inner)", t_cont * 1e3, "ms"),
         Row("one frame in all 11 studio views (shared BVH + AO)", t_views * 1e3, "ms"),
     ]
     sec.notes += [
         "Reference: full-frame rays, AoS numpy, 9 shadow rays + 4 AO rays per pixel, same Open3D ray caster.",
-        "The BVH build is single-threaded inside Open3D and cannot be shared between frames (geometry "
-        "changes); between the views of one frame it is shared via `scene=`.",
-        "Timings are best-of-N wall clock on a shared 2-core machine; other jobs running at the same time "
-        "inflate them.",
+        f"Floor of this design, measured: the Open3D calls of a frame take {f_o3d * 1e3:.1f} ms "
+        f"(the BVH build alone {t_build * 1e3:.1f} ms with {R._nthreads()} threads, {t_build1 * 1e3:.1f} ms with 1: "
+        f"Open3D builds single-threaded) and hold the GIL — a pure-Python thread was stalled for "
+        f"{gil_gap * 1e3:.1f} ms of a {(t1 - t0) * 1e3:.1f} ms build — so no other work of the process "
+        f"overlaps them. The rest of the frame is {numpy_t * 1e3:.1f} ms of numpy/OpenCV: even split perfectly over {ncores} cores the frame would take "
+        f"≥ {floor * 1e3:.0f} ms. Open3D 0.20's RaycastingScene exposes no refit, build quality or scene "
+        "flags, so the per-frame rebuild (the geometry changes every frame) is not avoidable through it; a "
+        "refitting BVH needs another Embree binding, whose hits would have to be proven bitwise identical "
+        "(edge ties resolve by traversal order) before the dataset could use it.",
+        "Between the views of one frame the BVH is shared via `scene=`.",
+        f"Timings are best-of-N wall clock on a shared {ncores}-core machine (1-minute load average {load:.2f} at "
+        "the end of the suite); other jobs running at the same time inflate them.",
     ]
     return sec

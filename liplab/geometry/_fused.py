@@ -195,7 +195,8 @@ def _substitute8(Lp, Li, Lx, Up, Ui, Ux, inv_diag, w):
             a6 -= u * w[j, 6]
             a7 -= u * w[j, 7]
         d = inv_diag[i]
-        w[i, 0], w[i, 1], w[i, 2], w[i, 3], w[i, 4], w[i, 5], w[i, 6], w[i, 7] = a0 * d, a1 * d, a2 * d, a3 * d, a4 * d, a5 * d, a6 * d, a7 * d
+        w[i, 0], w[i, 1], w[i, 2], w[i, 3] = a0 * d, a1 * d, a2 * d, a3 * d
+        w[i, 4], w[i, 5], w[i, 6], w[i, 7] = a4 * d, a5 * d, a6 * d, a7 * d
 
 
 @numba.njit(**_JIT)
