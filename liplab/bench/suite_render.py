@@ -230,8 +230,8 @@ def run(quick: bool) -> Section:
         f"Open3D builds single-threaded) and hold the GIL — a pure-Python thread was stalled for "
         f"{gil_gap * 1e3:.1f} ms of a {(t1 - t0) * 1e3:.1f} ms build — so no other work of the process "
         f"overlaps them. The rest of the frame is {numpy_t * 1e3:.1f} ms of numpy/OpenCV: even split "
-        f"perfectly over {ncores} cores the frame would take ≥ {floor * 1e3:.0f} ms. Open3D 0.20's RaycastingScene exposes no refit, build quality or scene "
-        "flags, so the per-frame rebuild (the geometry changes every frame) is not avoidable through it; a "
+        f"perfectly over {ncores} cores the frame would take ≥ {floor * 1e3:.0f} ms. Open3D 0.20's "
+        "RaycastingScene exposes no refit, build quality or scene flags, so the per-frame rebuild (the geometry changes every frame) is not avoidable through it; a "
         "refitting BVH needs another Embree binding, whose hits would have to be proven bitwise identical "
         "(edge ties resolve by traversal order) before the dataset could use it.",
         "Between the views of one frame the BVH is shared via `scene=`.",
