@@ -225,15 +225,16 @@ def run(quick: bool) -> Section:
     ]
     sec.notes += [
         "Reference: full-frame rays, AoS numpy, 9 shadow rays + 4 AO rays per pixel, same Open3D ray caster.",
-        f"Floor of this design, measured: the Open3D calls of a frame take {f_o3d * 1e3:.1f} ms "
-        f"(the BVH build alone {t_build * 1e3:.1f} ms with {R._nthreads()} threads, {t_build1 * 1e3:.1f} ms with 1: "
-        f"Open3D builds single-threaded) and hold the GIL — a pure-Python thread was stalled for "
+        f"Floor of this design, measured: the Open3D calls of a frame take {f_o3d * 1e3:.1f} ms (the BVH build "
+        f"alone {t_build * 1e3:.1f} ms with {R._nthreads()} threads, {t_build1 * 1e3:.1f} ms with 1: Open3D "
+        "builds single-threaded) and hold the GIL — a pure-Python thread was stalled for "
         f"{gil_gap * 1e3:.1f} ms of a {(t1 - t0) * 1e3:.1f} ms build — so no other work of the process "
         f"overlaps them. The rest of the frame is {numpy_t * 1e3:.1f} ms of numpy/OpenCV: even split "
         f"perfectly over {ncores} cores the frame would take ≥ {floor * 1e3:.0f} ms. Open3D 0.20's "
-        "RaycastingScene exposes no refit, build quality or scene flags, so the per-frame rebuild (the geometry changes every frame) is not avoidable through it; a "
-        "refitting BVH needs another Embree binding, whose hits would have to be proven bitwise identical "
-        "(edge ties resolve by traversal order) before the dataset could use it.",
+        "RaycastingScene exposes no refit, build quality or scene flags, so the per-frame rebuild (the "
+        "geometry changes every frame) is not avoidable through it; a refitting BVH needs another Embree "
+        "binding, whose hits would have to be proven bitwise identical (edge ties resolve by traversal "
+        "order) before the dataset could use it.",
         "Between the views of one frame the BVH is shared via `scene=`.",
         f"Timings are best-of-N wall clock on a shared {ncores}-core machine (1-minute load average {load:.2f} at "
         "the end of the suite); other jobs running at the same time inflate them.",
