@@ -425,10 +425,12 @@ def rasterize(mesh: RenderMesh, camera: PinholeCamera, *, roi=None, nthreads: in
         cu = np.take(mesh.uv, fid, axis=0)  # (M, 3, 2)
         uv = np.stack([w0 * cu[:, 0, c] + w1 * cu[:, 1, c] + w2 * cu[:, 2, c] for c in range(2)])
     spec = interp(mesh.specular)
-    return Fragments(W, H, box, pix.astype(np.int64), hit.astype(np.int64), fid.astype(np.int32), bary,
-                     depth.astype(np.float32), pos.astype(np.float32), nrm.astype(np.float32), gn.astype(np.float32),
-                     view.astype(np.float32), uv.astype(np.float32), np.take(mesh.face_labels, fid),
-                     spec.astype(np.float32), scene, eps, mesh, vn)
+    # copy=False: these are fresh arrays of the right dtype already; a second copy of each is ~0.3 ms.
+    f32, i64 = np.float32, np.int64
+    return Fragments(W, H, box, pix.astype(i64, copy=False), hit.astype(i64, copy=False), fid.astype(np.int32),
+                     bary, depth.astype(f32, copy=False), pos.astype(f32, copy=False), nrm.astype(f32, copy=False),
+                     gn.astype(f32, copy=False), view.astype(f32, copy=False), uv.astype(f32, copy=False),
+                     np.take(mesh.face_labels, fid), spec.astype(f32, copy=False), scene, eps, mesh, vn)
 
 
 # --------------------------------------------------------------------------------------------- shading
@@ -453,7 +455,7 @@ def _box3_within(frags: Fragments, values: np.ndarray, tol_cm: float = 0.15) -> 
     z = frags.depth_c
     zimg[centre] = z
     vimg[centre] = values
-    num = values.astype(np.float32).copy()
+    num = np.array(values, dtype=np.float32)  # one copy (astype(...).copy() made two)
     den = np.ones(len(values), np.float32)
     tol = np.float32(tol_cm)
     for dy in (-1, 0, 1):
@@ -616,7 +618,7 @@ def light_terms(frags: Fragments, lighting: Lighting, *, shadows: bool = True, a
         tri = mesh.F_t
         occl = ((1 - w1 - w2) * np.take(vertex_ao, np.take(tri[0], frags.fid))
                 + w1 * np.take(vertex_ao, np.take(tri[1], frags.fid))
-                + w2 * np.take(vertex_ao, np.take(tri[2], frags.fid))).astype(np.float32)
+                + w2 * np.take(vertex_ao, np.take(tri[2], frags.fid))).astype(np.float32, copy=False)
     ao_term = 1.0 - np.float32(lighting.ambient_occlusion_strength) * occl
 
     inv_pi = np.float32(1 / np.pi)
@@ -671,7 +673,8 @@ def light_terms(frags: Fragments, lighting: Lighting, *, shadows: bool = True, a
             dark = np.exp(-np.maximum(np.take(frags.depth_c, inside) - z_lips, 0) / np.float32(interior_falloff))
             diffuse[:, inside] *= dark
             spec[:, inside] *= dark
-    return {"diffuse": diffuse.astype(np.float32), "specular": spec, "visibility": vis, "occlusion": occl}
+    return {"diffuse": diffuse.astype(np.float32, copy=False), "specular": spec, "visibility": vis,
+            "occlusion": occl}
 
 
 def _albedo(frags: Fragments, albedo_tex: np.ndarray, label_albedo) -> np.ndarray:
