@@ -46,11 +46,12 @@ class _Factor:
 
     SuperLU in symmetric mode (``MMD_AT_PLUS_A`` ordering, no pivoting: ``P A P^T = L U``, one
     permutation; for an SPD matrix this is the Cholesky factor up to the diagonal scaling). The
-    factor is kept as plain CSC arrays because the triangular solves run in our own kernel: it
-    releases the GIL (so frame chunks solve on several cores), and each right-hand side goes
-    through the same operations however the right-hand sides are grouped, which makes a frame's
-    result independent of its batch (CHOLMOD's BLAS-3 solve changes the last bits with the number
-    of columns, measured). The solve of 3 x 100 frames is ~2x faster than cholespy's (one core).
+    factor is kept as plain CSR arrays because the triangular solves run in liplab's own kernel:
+    it releases the GIL, so frame chunks solve on several cores (cholespy's solve holds it,
+    measured), and each right-hand side goes through the same operations however the right-hand
+    sides are grouped, which makes a frame's result independent of its batch (CHOLMOD's BLAS-3
+    solve changes the last bits with the number of columns, measured). On one core the solve of
+    3 x 100 frames takes ~21 ms (cholespy: ~25 ms).
     """
 
     backend = "splu"
