@@ -169,6 +169,14 @@ def run(quick: bool) -> Section:
         R._cast, R._occluded = orig_cast, orig_occ
     f_total, f_o3d, f_cast, f_occ = best
 
+    # CPU time of a frame (all threads of the process): what a single-threaded Dask worker of the main
+    # job pays per frame, and insensitive to other jobs on the machine.
+    cpu = float("inf")
+    for _ in range(repeat):
+        c0 = time.process_time()
+        ours()
+        cpu = min(cpu, time.process_time() - c0)
+
     # Does Open3D release the GIL while it builds? A pure-Python thread records how long it was stalled.
     stamps, stop = [], threading.Event()
 
@@ -220,6 +228,7 @@ def run(quick: bool) -> Section:
         Row("    of which the first cast (BVH build + primary rays)", f_cast * 1e3, "ms"),
         Row("    of which the occlusion casts (shadows, AO)", sum(f_occ) * 1e3, "ms"),
         Row("  inside one render call: everything else (numpy, OpenCV)", numpy_t * 1e3, "ms"),
+        Row("  CPU time of one render call (all threads)", cpu * 1e3, "ms"),
         Row("contours_from_labels (outer + inner)", t_cont * 1e3, "ms"),
         Row("one frame in all 11 studio views (shared BVH + AO)", t_views * 1e3, "ms"),
     ]
