@@ -95,6 +95,19 @@ def _bandwidth(W: np.ndarray, threads: int) -> float:
     return W.nbytes / t
 
 
+def _cpu_time(fn, *, repeat: int = 5, number: int = 1) -> float:
+    """Best CPU time (this process, all threads) in seconds of ``number`` calls of ``fn``. For the
+    single-threaded stages it is the time the stage needs when it has a core: unlike wall time it
+    does not grow when other jobs share the machine."""
+    best = float("inf")
+    for _ in range(repeat):
+        c0 = time.process_time()
+        for _ in range(number):
+            fn()
+        best = min(best, (time.process_time() - c0) / number)
+    return best
+
+
 def run(quick: bool = False) -> Section:
     from liplab.features import contour_distances
     from liplab.geometry import Reconstructor, _fused
@@ -158,11 +171,11 @@ def run(quick: bool = False) -> Section:
     sol = np.empty_like(rhs)
     Xout = np.empty((n, len(V), 3))
     reps = 2 if quick else 5
-    t_feat = best_time(lambda: features(H), repeat=reps)
-    t_rbf = best_time(lambda: predict(X), repeat=reps)
-    t_dec = best_time(lambda: _fused.rhs_frames(*dec_args), repeat=reps)
-    t_solve = best_time(lambda: _fused.lu_solve(*rec._factor.arrays, rhs, sol), repeat=reps)
-    t_add = best_time(lambda: _fused.add_displacements(C3, 1, sol, _NO_POSE, 0, False, rec.free_ids, 0, n, Xout),
+    t_feat = _cpu_time(lambda: features(H), repeat=reps)
+    t_rbf = _cpu_time(lambda: predict(X), repeat=reps)
+    t_dec = _cpu_time(lambda: _fused.rhs_frames(*dec_args), repeat=reps)
+    t_solve = _cpu_time(lambda: _fused.lu_solve(*rec._factor.arrays, rhs, sol), repeat=reps)
+    t_add = _cpu_time(lambda: _fused.add_displacements(C3, 1, sol, _NO_POSE, 0, False, rec.free_ids, 0, n, Xout),
                       repeat=reps)
     t_rec = best_time(lambda: rec.reconstruct(H, Y), repeat=reps)
     t_rbf1 = best_time(lambda: predict(X[:1]), repeat=reps)
@@ -216,15 +229,16 @@ def run(quick: bool = False) -> Section:
             reference=1.0 / ref, target="≥ 1,000 frames/s", passed=None if quick else fps >= 1000),
         Row("full correction, one frame", t_single * 1e3, "ms/frame", reference=ref * 1e3, target="≤ 3 ms",
             passed=None if quick else t_single * 1e3 <= 3),
-        Row("  split, one thread each: features (33 PCA + 20 contour distances)", ms(t_feat), "ms/frame"),
+        Row("  split (CPU time, one thread each): features (33 PCA + 20 contour distances)", ms(t_feat),
+            "ms/frame"),
         Row(f"  split: RBF layer ({N} × {D:,} sgemm, 1 BLAS thread)", ms(t_rbf), "ms/frame"),
         Row("  split: decode + edge mapping + D product (fused kernel)", ms(t_dec), "ms/frame"),
         Row(f"  split: triangular solves ({nf:,} unknowns × 3 columns)", ms(t_solve), "ms/frame"),
         Row("  split: displacements added to the frame", ms(t_add), "ms/frame"),
-        Row(f"  reconstruction as called ({_n_threads()} threads over frame chunks)", ms(t_rec), "ms/frame"),
-        Row("  one frame: features / RBF / reconstruction", t_feat1 * 1e3, "ms"),
-        Row("    RBF of one frame (reads the whole weight matrix)", t_rbf1 * 1e3, "ms"),
-        Row("    reconstruction of one frame", t_rec1 * 1e3, "ms"),
+        Row(f"  reconstruction as called, wall ({_n_threads()} threads over frame chunks)", ms(t_rec), "ms/frame"),
+        Row("  one frame, wall: features", t_feat1 * 1e3, "ms"),
+        Row("  one frame, wall: RBF (reads the whole weight matrix)", t_rbf1 * 1e3, "ms"),
+        Row("  one frame, wall: reconstruction", t_rec1 * 1e3, "ms"),
     ]
     sec.notes += [
         f"Limits on this machine ({ncores} cores): the RBF product is {rbf_flops / 1e6:.1f} MFLOP per frame and "
