@@ -151,7 +151,7 @@ def run(quick: bool = False) -> Section:
     stream_equal = all(np.array_equal(a, b) for a, b in zip(seq, stream_out))
 
     # Interleaved repeats (best of R each): the machine is shared, the best run is the least disturbed.
-    R = 2 if quick else 5
+    R = 2 if quick else 8
     t_batch = t_stream = t_single = float("inf")
     for _ in range(R):
         t_batch = min(t_batch, best_time(lambda: correct(H), repeat=1))
