@@ -200,16 +200,41 @@ def run_track(dataset, selection: Selection | None = None, *, executor=None, ove
     """§3.2: the coarse monocular tracker on every selected take."""
     from liplab.tracking.run import track_dataset
 
+    from liplab.dataset.select import select_takes
+    from liplab.tracking.adopt import adopt_identity, adopt_take, is_imported
+    from liplab.tracking.model import FaceModel
+
     sel = selection or Selection()
+    ds, pairs = select_takes(dataset, subjects=sel.subjects_csv, takes=sel.takes_csv)
+    # takes whose Coarse mesh another tracker made are adopted (their poses estimated), not re-tracked
+    imported = [(sub, t) for sub, t in pairs if is_imported(sub.take(t))]
+    rows, lines = [], []
     with _Timer() as t:
-        s = track_dataset(dataset, subjects=sel.subject_list, takes=sel.take_list, overwrite=overwrite,
-                          landmarks=landmarks, camera=camera, model=model, settings=settings,
-                          identity_frames=identity_frames, executor=executor)
-    rows = [TakeRow(r.subject, r.take, "written", r.frames, detail=f"{r.untracked} untracked" if r.untracked else "")
-            for r in s.results]
-    rows += [TakeRow(*_take_of(f), status="failed", detail=f) for f in s.failed]
-    return StageReport("track", rows, t.seconds, info={"lines": s.lines,
-                                                       "untracked": sum(r.untracked for r in s.results)})
+        if imported:
+            fm = FaceModel.for_dataset(ds.root) if model is None else (model if isinstance(model, FaceModel)
+                                                                       else FaceModel.load(model))
+            alphas = {}
+            for sub, name in imported:
+                t0 = time.perf_counter()
+                if sub.name not in alphas:
+                    alphas[sub.name] = adopt_identity(sub, fm)
+                n = adopt_take(sub.take(name), fm, alphas[sub.name], overwrite=True)
+                rows.append(TakeRow(sub.name, name, "written", n, time.perf_counter() - t0,
+                                    detail="adopted another tracker's mesh (pose estimated)"))
+                lines.append(f"{sub.take(name).path}: adopted the imported Coarse mesh ({n} frames; poses estimated)")
+        rest = [(sub, name) for sub, name in pairs if (sub, name) not in imported]
+        s = None
+        if rest or not imported:
+            s = track_dataset(ds.root, subjects=sorted({sub.name for sub, _ in rest}) or sel.subject_list,
+                              takes=sorted({name for _, name in rest}) or sel.take_list, overwrite=overwrite,
+                              landmarks=landmarks, camera=camera, model=model, settings=settings,
+                              identity_frames=identity_frames, executor=executor)
+            rows += [TakeRow(r.subject, r.take, "written", r.frames,
+                             detail=f"{r.untracked} untracked" if r.untracked else "") for r in s.results]
+            rows += [TakeRow(*_take_of(f), status="failed", detail=f) for f in s.failed]
+            lines += s.lines
+    return StageReport("track", rows, t.seconds, info={"lines": lines,
+                                                       "untracked": sum(r.untracked for r in s.results) if s else 0})
 
 
 def run_correspond(dataset, selection: Selection | None = None, *, executor=None, overwrite: bool = False,

@@ -40,10 +40,8 @@ def face_mask(model: FaceModel) -> np.ndarray:
 
 
 def stable_vertices(model: FaceModel, frac: float = 0.05) -> np.ndarray:
-    """(V,) bool: skull-attached vertices outside the mouth region that no blendshape moves by more
-    than ``frac`` of the largest blendshape motion (used for the rigid alignment of the truth)."""
-    motion = np.linalg.norm(model.blendshapes, axis=-1).max(axis=0)
-    return (~model.mouth_vertices) & (motion <= frac * motion.max())
+    """(V,) bool: the model's skull-attached vertices (:meth:`FaceModel.stable_vertices`)."""
+    return model.stable_vertices(frac)
 
 
 def neutral_shape(model: FaceModel, alpha: np.ndarray) -> np.ndarray:

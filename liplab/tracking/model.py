@@ -199,6 +199,12 @@ class FaceModel:
         flat = alpha @ self._ident_flat + w @ self._blend_flat        # one GEMM for all frames
         return self.neutral + flat.reshape(flat.shape[:-1] + (self.n_vertices, 3))
 
+    def stable_vertices(self, frac: float = 0.05) -> np.ndarray:
+        """(V,) bool: skull-attached vertices — outside the mouth region and moved by no blendshape by
+        more than ``frac`` of the largest blendshape motion (rigid alignments use them)."""
+        motion = np.linalg.norm(self.blendshapes, axis=-1).max(axis=0)
+        return (~self.mouth_vertices) & (motion <= frac * motion.max())
+
     def landmarks(self, V: np.ndarray) -> np.ndarray:
         """``(..., 68, 3)`` landmark positions on vertices ``V (..., V, 3)``."""
         V = np.asarray(V, dtype=np.float64)
