@@ -25,7 +25,8 @@ def add_arguments(p):
     p.add_argument("--dataset", type=Path, default=None,
                    help="run on an existing (e.g. converted) dataset instead of generating one")
     p.add_argument("--reports", type=Path, default=None,
-                   help="output folder (default: reports/ for the default profile, reports/<profile>/ otherwise)")
+                   help="output folder (default: reports/ for the default profile, reports/<profile>/ for another "
+                        "profile, DATASET/reports/ with --dataset)")
     from liplab.parallel import add_arguments as parallel_arguments
 
     parallel_arguments(p)
@@ -34,8 +35,12 @@ def add_arguments(p):
 def run(args) -> int:
     from liplab.pipeline import reproduce
 
-    reports = args.reports or (Path("reports") if args.profile == "default" and args.dataset is None
-                               else Path("reports") / (args.profile if args.dataset is None else args.dataset.name))
+    if args.reports is not None:
+        reports = args.reports
+    elif args.dataset is not None:
+        reports = args.dataset / "reports"          # your data's reports stay with your data
+    else:
+        reports = Path("reports") if args.profile == "default" else Path("reports") / args.profile
     readme = reproduce(dataset=args.dataset, profile=args.profile, reports=reports, workers=args.workers,
                        scheduler=args.scheduler)
     print(readme)
