@@ -16,8 +16,6 @@ options or an upstream result changed.
 
 from __future__ import annotations
 
-import ast
-import functools
 import hashlib
 import json
 import platform
@@ -26,75 +24,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from liplab.codekeys import code_key, import_closure  # noqa: F401  (import_closure: tests, users)
 from liplab.errors import InputError
 from liplab.io_utils import atomic_write_text
 from liplab.log import log
-
-PACKAGE = Path(__file__).resolve().parent
-
-
-# ------------------------------------------------------------------------------ code keys
-def _module_file(name: str) -> Path | None:
-    rel = name.split(".")[1:]
-    base = PACKAGE.joinpath(*rel)
-    for cand in (base.with_suffix(".py"), base / "__init__.py"):
-        if cand.is_file():
-            return cand
-    return None
-
-
-def _imports_of(path: Path, module: str) -> set[str]:
-    """liplab modules a source file imports (module level and inside functions), resolved to files."""
-    tree = ast.parse(path.read_text(), filename=str(path))
-    pkg = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
-    out = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names = [a.name for a in node.names]
-        elif isinstance(node, ast.ImportFrom):
-            if node.level:
-                base = pkg.split(".")
-                base = base[:len(base) - node.level + 1]
-                mod = ".".join(base + ([node.module] if node.module else []))
-            else:
-                mod = node.module or ""
-            names = [mod] + [f"{mod}.{a.name}" for a in node.names]
-        else:
-            continue
-        for n in names:
-            if n == "liplab" or n.startswith("liplab."):
-                # the module itself and every package on the way (their __init__ runs on import)
-                parts = n.split(".")
-                for k in range(1, len(parts) + 1):
-                    if _module_file(".".join(parts[:k])) is not None:
-                        out.add(".".join(parts[:k]))
-    return out
-
-
-@functools.lru_cache(maxsize=None)
-def import_closure(module: str) -> frozenset[str]:
-    """Every liplab module that importing ``module`` (and calling its functions) can load."""
-    seen, todo = set(), [module]
-    while todo:
-        m = todo.pop()
-        if m in seen:
-            continue
-        f = _module_file(m)
-        if f is None:
-            continue
-        seen.add(m)
-        todo.extend(_imports_of(f, m) - seen)
-    return frozenset(seen)
-
-
-def code_key(*modules: str) -> str:
-    """Content hash of the sources of the import closures of ``modules``."""
-    h = hashlib.sha256()
-    for m in sorted(set().union(*(import_closure(x) for x in modules))):
-        h.update(m.encode())
-        h.update(_module_file(m).read_bytes())
-    return h.hexdigest()[:20]
-
 
 # ------------------------------------------------------------------------------ stages
 @dataclass

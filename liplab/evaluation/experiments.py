@@ -68,22 +68,8 @@ def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, 
     return specs
 
 
-def code_key(*modules: str) -> str:
-    """Content hash of liplab source files (package-relative paths or folders)."""
-    import liplab
-
-    base = Path(liplab.__file__).parent
-    h = hashlib.sha256()
-    for m in modules:
-        p = base / m
-        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
-        for f in files:
-            h.update(str(f.relative_to(base)).encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()[:16]
-
-
-MODEL_CODE = ("features.py", "regress.py", "correction", "geometry", "modelio.py")
+#: the code a trained model depends on: the import closure of the correction package
+MODEL_CODE = ("liplab.correction",)
 
 
 def dataset_key(ds) -> str:
@@ -114,6 +100,8 @@ class Experiment:
         self._models: dict = {}
         self._recs: dict = {}
         self.ds_key = dataset_key(ds)
+        from liplab.codekeys import code_key
+
         self.code_key = code_key(*MODEL_CODE)
         self.true_embedding = load_true_embedding(ds, self.model.n_vertices)
         if metric not in ("auto", "true", "surface"):
@@ -236,6 +224,44 @@ METRIC_LABELS = {
 METRIC_COLUMNS = {"true": "true_cm", "surface": "surface_cm", "registration": "registration_cm"}
 
 
+def _surface_errors_cached(exp: Experiment, meshes: dict, H: np.ndarray, hq_faces: np.ndarray) -> dict:
+    """Surface errors (F,) per method; the slow ICP + ray casting runs only for meshes not measured
+    before: the cache (``<models>/surface_errors/``) is keyed by the bytes of the meshes, the HQ frames,
+    the masks and the metric's code, so a cached value is exactly what a recomputation gives (the
+    protocols measure the same Base and MS meshes several times)."""
+    from liplab.evaluation.metrics import surface_errors
+    from liplab.io_utils import atomic_path
+    from liplab.codekeys import code_key as closure_key
+
+    m = exp.model
+    h = hashlib.sha1()
+    for a in (H, hq_faces, m.mouth_vertices, m.lip_vertices):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(closure_key("liplab.evaluation.metrics").encode())
+    base = h.hexdigest()
+    cache = Path(exp.models_dir) / "surface_errors"
+    keys = {meth: hashlib.sha1((base + hashlib.sha1(np.ascontiguousarray(V, np.float64).tobytes()).hexdigest())
+                               .encode()).hexdigest()[:24] for meth, V in meshes.items()}
+    out, todo = {}, []
+    for meth, k in keys.items():
+        f = cache / f"{k}.npy"
+        if f.is_file():
+            try:
+                out[meth] = np.load(f, allow_pickle=False)
+                continue
+            except (OSError, ValueError):
+                pass
+        todo.append(meth)
+    if todo:        # every method against the same HQ frames: one BVH per frame for all of them
+        cache.mkdir(parents=True, exist_ok=True)
+        for meth, e in zip(todo, surface_errors([meshes[t] for t in todo], H, hq_faces, m.mouth_vertices,
+                                                m.lip_vertices)):
+            out[meth] = e
+            with atomic_path(cache / f"{keys[meth]}.npy") as tmp:
+                np.save(tmp, e, allow_pickle=False)
+    return out
+
+
 def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.ndarray], *,
                  surface: bool = True) -> pd.DataFrame:
     """Per-frame lip-region errors (cm) of several methods' world meshes on one take, in every metric.
@@ -246,7 +272,7 @@ def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.
     targets are built through, so only for comparison with the paper) and ``error_cm``: the primary
     metric of the experiment (:attr:`Experiment.primary_metric`).
     """
-    from liplab.evaluation.metrics import lip_error, surface_errors
+    from liplab.evaluation.metrics import lip_error
     from liplab.geometry import Embedding, resample
 
     tk = exp.ds.subject(subject).take(take)
@@ -276,9 +302,8 @@ def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.
         for method, V in meshes.items():
             errs[metric][method] = lip_error(V, Hh, m.mouth_vertices, m.lip_vertices)
     need_surface = surface or exp.primary_metric == "surface"
-    if need_surface:        # every method against the same HQ frames: one BVH per frame for all of them
-        errs["surface"] = dict(zip(meshes, surface_errors(list(meshes.values()), H, hq_faces, m.mouth_vertices,
-                                                          m.lip_vertices)))
+    if need_surface:
+        errs["surface"] = _surface_errors_cached(exp, meshes, H, hq_faces)
     rows = []
     for method, V in meshes.items():
         cols = {METRIC_COLUMNS[k]: errs[k].get(method, nan) for k in METRIC_COLUMNS}
