@@ -43,12 +43,53 @@ class Stage:
     what: str = ""
 
 
+class PeakMemory:
+    """Peak resident memory (bytes) of this process and its children (the Dask workers) while the
+    ``with`` block runs, sampled every ``interval`` seconds by a background thread."""
+
+    def __init__(self, interval: float = 0.5):
+        self.interval = interval
+        self.peak = 0
+
+    def _sample(self) -> int:
+        import psutil
+
+        me = psutil.Process()
+        total = me.memory_info().rss
+        for child in me.children(recursive=True):
+            try:
+                total += child.memory_info().rss
+            except psutil.Error:     # a worker that just exited
+                pass
+        return total
+
+    def __enter__(self):
+        import threading
+
+        self._stop = threading.Event()
+        self.peak = self._sample()
+
+        def loop():
+            while not self._stop.wait(self.interval):
+                self.peak = max(self.peak, self._sample())
+
+        self._thread = threading.Thread(target=loop, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self._sample())
+
+
 class StageRunner:
     def __init__(self, marker_dir: Path):
         self.marker_dir = marker_dir
         self.keys: dict[str, str] = {}
         self.seconds: dict[str, float] = {}
         self.cached: dict[str, bool] = {}
+        self.peak_bytes: dict[str, int] = {}
 
     def key(self, st: Stage) -> str:
         h = hashlib.sha256()
@@ -67,17 +108,21 @@ class StageRunner:
             if done.get("key") == k:
                 self.keys[st.name] = k
                 self.seconds[st.name] = float(done.get("seconds", 0.0))
+                self.peak_bytes[st.name] = int(done.get("peak_bytes", 0))
                 self.cached[st.name] = True
                 log(f"stage {st.name}: up to date (cached, key {k})")
                 return None
         log(f"stage {st.name}: running ({st.what})")
         t0 = time.perf_counter()
-        result = st.run()
+        with PeakMemory() as mem:
+            result = st.run()
         dt = time.perf_counter() - t0
         self.marker_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(marker, json.dumps({"key": k, "seconds": round(dt, 1), "finished": time.time()}))
+        atomic_write_text(marker, json.dumps({"key": k, "seconds": round(dt, 1), "peak_bytes": mem.peak,
+                                              "finished": time.time()}))
         self.keys[st.name] = k
         self.seconds[st.name] = dt
+        self.peak_bytes[st.name] = mem.peak
         self.cached[st.name] = False
         log(f"stage {st.name}: done in {dt:.1f} s" + (f" — {result.summary()}" if hasattr(result, "summary") else ""))
         return result
@@ -191,10 +236,13 @@ def write_readme(reports: Path, runner: StageRunner, dataset: Path, wall: float,
             lines.append(f"| [{f}]({f}) | {what} |")
     lines += ["", "## Machine", "",
               f"{platform.machine()}, {len(os.sched_getaffinity(0))} cores, Python {platform.python_version()}, "
-              f"{platform.platform()}", "", "## Wall time per stage", "", "| stage | seconds | |", "|---|---:|---|"]
+              f"{platform.platform()}", "", "## Wall time and peak memory per stage", "",
+              "Peak memory: resident memory of the main process and its Dask workers together, sampled every 0.5 s.",
+              "", "| stage | seconds | peak memory (GiB) | |", "|---|---:|---:|---|"]
     for k, v in runner.seconds.items():
-        lines.append(f"| {k} | {v:.0f} | {'cached (from an earlier run)' if runner.cached.get(k) else ''} |")
-    lines += [f"| total (this run) | {wall:.0f} | |", ""]
+        gib = runner.peak_bytes.get(k, 0) / 2 ** 30
+        lines.append(f"| {k} | {v:.0f} | {gib:.2f} | {'cached (from an earlier run)' if runner.cached.get(k) else ''} |")
+    lines += [f"| total (this run) | {wall:.0f} | {max(runner.peak_bytes.values(), default=0) / 2 ** 30:.2f} | |", ""]
     return atomic_write_text(reports / "README.md", "\n".join(lines))
 
 
