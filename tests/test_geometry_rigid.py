@@ -42,15 +42,34 @@ def test_mirrored_points_still_give_a_rotation():
     np.testing.assert_allclose(np.linalg.det(R), 1.0)
 
 
-def test_pose_matrix_form_is_the_correction_modules_copy_bit_for_bit():
-    """liplab.correction._kabsch_batch can be replaced by ``to_pose_matrix(1.0, *kabsch(src, dst))``
-    without changing a bit of the training targets."""
-    from liplab.correction import _kabsch_batch
+def _former_copy(src, dst):
+    """The correction's former private Kabsch (now geometry.poses.rigid_pose), verbatim: the arithmetic the
+    training targets, the evaluation tables and the committed datasets were computed with."""
+    cs, cd = src.mean(1, keepdims=True), dst.mean(1, keepdims=True)
+    H = np.einsum("fni,fnj->fij", src - cs, dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(np.einsum("fij,fjk->fik", U, Vt)))
+    D = np.tile(np.eye(3), (len(src), 1, 1))
+    D[:, 2, 2] = d
+    R = np.swapaxes(Vt, 1, 2) @ D @ np.swapaxes(U, 1, 2)
+    M = np.tile(np.eye(4), (len(src), 1, 1))
+    M[:, :3, :3] = R
+    M[:, :3, 3] = cd[:, 0] - np.einsum("fij,fj->fi", R, cs[:, 0])
+    return M
 
-    src, dst, _, _ = _pairs(11, F=20, k=300)
-    assert np.array_equal(to_pose_matrix(1.0, *kabsch(src, dst)), _kabsch_batch(src, dst))
-    ref = np.broadcast_to(dst[0], src.shape)  # the correction's call: one reference for every frame
-    assert np.array_equal(to_pose_matrix(1.0, *kabsch(src, ref)), _kabsch_batch(src, ref))
+
+def test_same_bits_as_the_former_copies():
+    """Merging the copies changed no result: kabsch (and its 4x4 form rigid_pose) returns exactly what the
+    correction's and the metrics' copies returned."""
+    from liplab.geometry.poses import rigid_pose
+
+    for seed in range(5):
+        src, dst, _, _ = _pairs(11 + seed, F=20, k=300)
+        ref = np.broadcast_to(dst[0], src.shape)  # the correction's call: one reference for every frame
+        for b in (dst, ref):
+            want = _former_copy(src, b)
+            assert np.array_equal(to_pose_matrix(1.0, *kabsch(src, b)), want)
+            assert np.array_equal(rigid_pose(src, b), want)
 
 
 def test_bad_input():

@@ -31,12 +31,11 @@ ENTRY_POINTS = {("liplab.__main__", "liplab.cli")}
 # below is checked on the graph without these edges. Remove an entry when its import is gone: the test
 # fails on entries that no longer exist.
 ALLOWED_FOR_NOW: set[tuple[str, str]] = {
-    # closes the cycle protocols <-> ladder: protocols registers the ladder runner (RUNNERS["ladder"]) and
-    # ladder uses protocols' table helpers; fix: move those helpers below both, or register the runner in
-    # ladder.py
+    # closes the cycle protocols <-> ladder: protocols declares the ladder protocol (@protocol("ladder") imports
+    # ladder.run_ladder) and ladder uses protocols' table helpers (_check_subjects, _md_table, metrics_note,
+    # ordering_checks, summary_table, ProtocolSkipped). Fix: move those helpers into a module below both, or
+    # declare the ladder protocol in ladder.py.
     ("liplab.evaluation.protocols", "liplab.evaluation.ladder"),
-    # the main job calls the CLI's parser and main(); fix: call the library functions the commands call
-    ("liplab.evaluation.reproduce", "liplab.cli"),
 }
 
 

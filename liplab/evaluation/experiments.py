@@ -68,22 +68,8 @@ def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, 
     return specs
 
 
-def code_key(*modules: str) -> str:
-    """Content hash of liplab source files (package-relative paths or folders)."""
-    import liplab
-
-    base = Path(liplab.__file__).parent
-    h = hashlib.sha256()
-    for m in modules:
-        p = base / m
-        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
-        for f in files:
-            h.update(str(f.relative_to(base)).encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()[:16]
-
-
-MODEL_CODE = ("features.py", "regress.py", "correction.py", "geometry", "modelio.py")
+#: the code a trained model depends on: the import closure of the correction package
+MODEL_CODE = ("liplab.correction",)
 
 
 def dataset_key(ds) -> str:
@@ -114,6 +100,8 @@ class Experiment:
         self._models: dict = {}
         self._recs: dict = {}
         self.ds_key = dataset_key(ds)
+        from liplab.codekeys import code_key
+
         self.code_key = code_key(*MODEL_CODE)
         self.true_embedding = load_true_embedding(ds, self.model.n_vertices)
         if metric not in ("auto", "true", "surface"):
@@ -154,7 +142,7 @@ class Experiment:
 
     # ---------------------------------------------------------------- models
     def get_model(self, spec: ModelSpec):
-        from liplab.correction import CorrectionModel
+        from liplab.correction import CorrectionModel, LayerSearchCV
         from liplab.modelio import load_model
 
         if spec.name in self._models:
@@ -171,11 +159,13 @@ class Experiment:
             except InputError:
                 pass
         data = [d for s in spec.subjects for d in self.train_data(s, spec.feature_set, spec.rotation_compensation)]
-        cm = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation)
-        cm.fit(data, self.model, self._extractor(spec.feature_set, spec.rotation_compensation), executor=self.executor)
+        est = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation)
+        search = LayerSearchCV(est).fit(data, self.model, self._extractor(spec.feature_set, spec.rotation_compensation),
+                                        executor=self.executor)
+        cm = search.best_estimator_
         cm.save(path, overwrite=True, extra_meta={"cache_key": key, "spec": asdict(spec), "dataset": str(self.ds.root)})
-        if cm.cv_ is not None:
-            cm.cv_.to_csv(self.models_dir / f"{spec.name}_cv.csv", index=False)
+        if search.cv_results_ is not None:
+            search.cv_results_.to_csv(self.models_dir / f"{spec.name}_cv.csv", index=False)
         log(f"trained {spec.name} on {cm.n_train_} frames ({', '.join(f'{k} = {v:g}' for k, v in cm.params_.items())})"
             f"; wrote {path}")
         self._models[spec.name] = cm
@@ -197,29 +187,18 @@ class Experiment:
         return self._recs[key]
 
     def corrected(self, spec: ModelSpec, subject: str, take: str, *, write: bool = False) -> np.ndarray:
-        """Corrected world meshes (F, V, 3) of a test take (untracked frames keep the tracker's mesh)."""
-        from liplab.correction import _apply, canonical_tracker
+        """Corrected world meshes (F, V, 3) of a test take (untracked frames keep the tracker's mesh);
+        ``write``: also store them in the take, as `liplab correct` does."""
+        from liplab.correction import canonical_tracker, corrected_meshes, write_corrected
 
         cm = self.get_model(spec)
         td = self.test_data(subject, take, spec.feature_set, spec.rotation_compensation)
         tk = self.ds.subject(subject).take(take)
         C, poses, _ = canonical_tracker(tk)
-        ctx = self.contexts[subject]
-        out = C.copy()
-        idx = np.flatnonzero(td.valid)
-        if idx.size:
-            out[idx] = self.reconstructor(ctx, cm.face_mask_).reconstruct(C[idx], cm.predict_layer(td.X[idx]))
-        V = _apply(poses, out)
+        rec = self.reconstructor(self.contexts[subject], cm.face_mask_)
+        V, ood = corrected_meshes(C, poses, td.X, td.valid, cm, rec, label=f"correct {subject}/{take}")
         if write:
-            which = f"Corrected/{spec.name}"
-            tk.write_mesh(which, V.astype(np.float32), self.model.faces, overwrite=True)
-            ood = np.full(len(V), -1.0)
-            if idx.size:
-                ood[idx] = cm.ood_score(td.X[idx])
-            tk.write_frame_data(which, "ood", ood.astype(np.float32))
-            tk.write_frame_data(which, "corrected", td.valid.astype(np.uint8))
-            tk.write_attribute(which, "model", spec.name)
-            tk.save()
+            write_corrected(tk, spec.name, V, ood, td.valid, self.model.faces, spec.name)
         return V
 
 
@@ -245,6 +224,44 @@ METRIC_LABELS = {
 METRIC_COLUMNS = {"true": "true_cm", "surface": "surface_cm", "registration": "registration_cm"}
 
 
+def _surface_errors_cached(exp: Experiment, meshes: dict, H: np.ndarray, hq_faces: np.ndarray) -> dict:
+    """Surface errors (F,) per method; the slow ICP + ray casting runs only for meshes not measured
+    before: the cache (``<models>/surface_errors/``) is keyed by the bytes of the meshes, the HQ frames,
+    the masks and the metric's code, so a cached value is exactly what a recomputation gives (the
+    protocols measure the same Base and MS meshes several times)."""
+    from liplab.evaluation.metrics import surface_errors
+    from liplab.io_utils import atomic_path
+    from liplab.codekeys import code_key as closure_key
+
+    m = exp.model
+    h = hashlib.sha1()
+    for a in (H, hq_faces, m.mouth_vertices, m.lip_vertices):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(closure_key("liplab.evaluation.metrics").encode())
+    base = h.hexdigest()
+    cache = Path(exp.models_dir) / "surface_errors"
+    keys = {meth: hashlib.sha1((base + hashlib.sha1(np.ascontiguousarray(V, np.float64).tobytes()).hexdigest())
+                               .encode()).hexdigest()[:24] for meth, V in meshes.items()}
+    out, todo = {}, []
+    for meth, k in keys.items():
+        f = cache / f"{k}.npy"
+        if f.is_file():
+            try:
+                out[meth] = np.load(f, allow_pickle=False)
+                continue
+            except (OSError, ValueError):
+                pass
+        todo.append(meth)
+    if todo:        # every method against the same HQ frames: one BVH per frame for all of them
+        cache.mkdir(parents=True, exist_ok=True)
+        for meth, e in zip(todo, surface_errors([meshes[t] for t in todo], H, hq_faces, m.mouth_vertices,
+                                                m.lip_vertices)):
+            out[meth] = e
+            with atomic_path(cache / f"{keys[meth]}.npy") as tmp:
+                np.save(tmp, e, allow_pickle=False)
+    return out
+
+
 def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.ndarray], *,
                  surface: bool = True) -> pd.DataFrame:
     """Per-frame lip-region errors (cm) of several methods' world meshes on one take, in every metric.
@@ -255,7 +272,7 @@ def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.
     targets are built through, so only for comparison with the paper) and ``error_cm``: the primary
     metric of the experiment (:attr:`Experiment.primary_metric`).
     """
-    from liplab.evaluation.metrics import lip_error, surface_errors
+    from liplab.evaluation.metrics import lip_error
     from liplab.geometry import Embedding, resample
 
     tk = exp.ds.subject(subject).take(take)
@@ -285,9 +302,8 @@ def frame_errors(exp: Experiment, subject: str, take: str, meshes: dict[str, np.
         for method, V in meshes.items():
             errs[metric][method] = lip_error(V, Hh, m.mouth_vertices, m.lip_vertices)
     need_surface = surface or exp.primary_metric == "surface"
-    if need_surface:        # every method against the same HQ frames: one BVH per frame for all of them
-        errs["surface"] = dict(zip(meshes, surface_errors(list(meshes.values()), H, hq_faces, m.mouth_vertices,
-                                                          m.lip_vertices)))
+    if need_surface:
+        errs["surface"] = _surface_errors_cached(exp, meshes, H, hq_faces)
     rows = []
     for method, V in meshes.items():
         cols = {METRIC_COLUMNS[k]: errs[k].get(method, nan) for k in METRIC_COLUMNS}
