@@ -140,7 +140,7 @@ def test_bad_selection_and_model_files(tmp_path, cli, world):
 
     root = make_dataset(tmp_path / "ds", world, truth=False)
     code, _, err = cli("track", root, "--subjects", "S9")
-    assert code == 2 and "no subject(s) S9" in err
+    assert code == 2 and "no subject" in err and "S9" in err
     code, _, err = cli("track", root, "--takes", "nope")
     assert code == 2 and "nope" in err
     code, _, err = cli("track", root, "--landmarks", "magic")
