@@ -137,7 +137,8 @@ def test_cameras_json_yaml_round_trip(cli, tmp_path):
     _images(tmp_path / "f", n=3)
     assert cli("convert", "images", tmp_path / "f", "--camera", "mono", *base)[0] == 0
     cam = _cam_json(tmp_path / "cams.json")
-    code, _, err = cli("convert", "cameras", tmp_path / "cams.json", *base, "--add")
+    # K in liplab's own pixel convention comes back exactly (the default, opencv, is tested in test_capture_cameras)
+    code, _, err = cli("convert", "cameras", tmp_path / "cams.json", *base, "--add", "--pixel-centre", "liplab")
     assert code == 0, err
     back = _take(ds).read_camera("mono")
     for a, b in ((back.K, cam.K), (back.R, cam.R), (back.t, cam.t)):
@@ -150,7 +151,7 @@ def test_cameras_json_yaml_round_trip(cli, tmp_path):
     (tmp_path / "cams.yaml").write_text(yaml.safe_dump({"units": "m", "cameras": [
         {"name": "side", "fx": 40.0, "fy": 41.0, "cx": 16.0, "cy": 12.0, "rvec": rvec, "t": [0.0, 0.0, 0.6],
          "image_size": [32, 24]}]}))
-    code, _, err = cli("convert", "cameras", tmp_path / "cams.yaml", *base, "--add")
+    code, _, err = cli("convert", "cameras", tmp_path / "cams.yaml", *base, "--add", "--pixel-centre", "liplab")
     assert code == 0, err
     side = _take(ds).read_camera("side")
     assert np.allclose(side.t, [0, 0, 60]) and side.K[1, 1] == 41.0 and np.abs(side.R - cam.R).max() < 1e-9

@@ -56,8 +56,8 @@ def test_clean_dataset_validates_and_info(cli, tmp_path):
     assert "validated 3 layer(s): 0 error(s), 0 warning(s)" in out
     code, out, _ = cli("info", ds.root)
     assert code == 0
-    assert "subject S1: 1 take(s); reference 10 vertices, 8 triangles, 68 landmarks" in out
-    assert "take T1: 4 frames at 30 fps (time codes 10..13)" in out
+    assert "subject S1 (trainable): 1 take(s); reference 10 vertices, 8 triangles, 68 landmarks" in out
+    assert "take T1 [train]: 4 frames at 30 fps (time codes 10..13)" in out
     assert "mesh GroundTruth: 20 vertices, 9 triangles, 4 frames" in out
     assert "mesh Coarse: 12 vertices, 5 triangles, 4 frames  [weights]" in out
     assert "camera mono: 16x12, fx 50.0 px" in out and "frame x4, contours x4" in out

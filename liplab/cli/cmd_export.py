@@ -43,7 +43,7 @@ defaultPrim /Take. The file is validated with pxr.UsdValidation before it replac
 
 
 def add_arguments(p):
-    p.add_argument("take", help="DATASET/SUBJECT/TAKE, or a take file (.usdc)")
+    p.add_argument("take", help="DATASET/SUBJECT/TAKE, with or without .usdc")
     p.add_argument("--out", type=Path, required=True, help="output file: .usd, .usda, .usdc or .usdz")
     p.add_argument("--as", dest="as_", choices=("meshes", "blendshapes"), default="meshes",
                    help="meshes: time-sampled meshes (default); blendshapes: the corrected mesh as a UsdSkel "
@@ -84,10 +84,24 @@ def _given(args, options: dict) -> list[str]:
     return [flag for dest, flag in options.items() if getattr(args, dest, None) not in (None, False)]
 
 
+def _take_path(spec: str) -> str:
+    """The take file ``spec`` names, in the forms info and validate accept; export needs one take."""
+    from liplab.dataset.select import resolve_target
+    from liplab.errors import InputError
+
+    kind, path = resolve_target(spec)
+    if kind != "take":
+        raise InputError(f"{spec} is a {'USD file' if kind == 'usd' else kind}: export writes one take "
+                         f"(DATASET/SUBJECT/TAKE, with or without .usdc)")
+    return str(path)
+
+
 def run(args) -> int:
     from liplab.dataset.export import export_take, open_take
     from liplab.errors import InputError
     from liplab.log import log, warn
+
+    args.take = _take_path(args.take)
 
     if args.as_ == "blendshapes":
         bad = _given(args, MESH_ONLY) + (["--no-normals"] if args.normals is False else [])

@@ -6,7 +6,8 @@ from pathlib import Path
 
 NAME = "validate"
 HELP = "check a dataset, subject or take (liplab checks + pxr.UsdValidation); exit 1 on errors"
-DESCRIPTION = """Validate a dataset folder, a subject folder, a take (.usdc) or any USD layer.
+DESCRIPTION = """Validate a dataset (DATASET), a subject (DATASET/SUBJECT), a take
+(DATASET/SUBJECT/TAKE, with or without .usdc) or any USD layer.
 
 liplab's checks: stage metadata (cm, Y up, fps, frame range, default prim),
 triangle topology and index ranges, finite points, one frame count for every
@@ -20,7 +21,7 @@ could not be read."""
 
 
 def add_arguments(p):
-    p.add_argument("path", type=Path, help="dataset folder, subject folder, take file or USD layer")
+    p.add_argument("path", type=Path, help="DATASET, DATASET/SUBJECT, DATASET/SUBJECT/TAKE[.usdc] or a USD layer")
     p.add_argument("--strict", action="store_true", help="treat warnings as errors")
     p.add_argument("--quick", action="store_true", help="skip reading every frame's points (NaN/Inf check)")
     p.add_argument("--no-usd-validators", dest="usd_validators", action="store_false",

@@ -39,7 +39,8 @@ from liplab.io_utils import atomic_path, check_writable_folder, path_lock
 from liplab.log import log, progress
 
 DEFAULT_FPS = 30.0
-UNIT_SCALE = {"cm": 1.0, "mm": 0.1, "m": 100.0}
+UNIT_SCALE = {"mm": 0.1, "cm": 1.0, "dm": 10.0, "m": 100.0}  # file unit -> cm (liplab's unit)
+UNITS = tuple(UNIT_SCALE)
 
 
 @dataclass
@@ -151,13 +152,32 @@ def _check_frames(take: Take, frames: int, what: str, replacing: list[str] = ())
 
 # ---------------------------------------------------------------------- meshes
 def _one_writer(convert):
-    """Run a conversion under its take's writer lock (:func:`writing_take`)."""
+    """Run a conversion under its take's writer lock (:func:`writing_take`); then, when ``role`` or
+    ``condition`` is given, record them in the dataset manifest (:mod:`liplab.dataset.manifest`).
+
+    Both are checked before anything is read or written. The manifest is written after the take: a
+    conversion killed in between leaves the take with its derived role (what a dataset without a
+    manifest has), never a manifest naming a take that does not exist.
+    """
     import functools
 
+    from liplab.dataset import manifest as mf
+
     @functools.wraps(convert)
-    def wrapper(source, *, dataset, subject: str, take: str, **kwargs):
+    def wrapper(source, *, dataset, subject: str, take: str, role: str | None = None,
+                condition: str | None = None, **kwargs):
+        if role is not None:
+            mf.check_role(role)
+        mf.check_condition(condition)
         with writing_take(dataset, subject, take):
-            return convert(source, dataset=dataset, subject=subject, take=take, **kwargs)
+            summary = convert(source, dataset=dataset, subject=subject, take=take, **kwargs)
+        if role is not None or condition is not None:
+            m = mf.update_take(Dataset.open(dataset), subject, take, role=role, condition=condition)
+            e = m.takes[(subject, take)]
+            summary.add(f"manifest: take {subject}/{take} has role {e.role}"
+                        + (f", condition {e.condition}" if e.condition else "")
+                        + f" ({Path(dataset) / 'dataset.usda'})")
+        return summary
 
     return wrapper
 
@@ -287,8 +307,11 @@ def _refuse_existing_mesh(t: Take, which: str, overwrite: bool) -> None:
 
 def _unit_scale(units: str) -> float:
     if units not in UNIT_SCALE:
-        raise InputError(f"unknown units {units!r}: use cm, mm or m")
+        raise InputError(f"unknown units {units!r}: use {', '.join(UNITS)}")
     return UNIT_SCALE[units]
+
+
+unit_scale = _unit_scale
 
 
 # ---------------------------------------------------------------------- images
@@ -426,8 +449,36 @@ def _import_video(source: Path, out_dir: Path) -> tuple[list[Path], tuple[int, i
 
 
 # ---------------------------------------------------------------------- cameras
+PIXEL_CENTRES = ("opencv", "liplab")
+# Aliases of each camera parameter: liplab's own JSON/YAML names first, then OpenCV's calibration
+# samples (calibration.cpp writes camera_matrix / distortion_coefficients / image_width), stereo and
+# ROS camera_info spellings.
+CAMERA_KEYS = {
+    "K": ("K", "camera_matrix", "cameraMatrix", "intrinsics", "M"),
+    "dist": ("dist", "distortion_coefficients", "dist_coeffs", "distCoeffs", "D"),
+    "R": ("R", "rotation_matrix"),
+    "rvec": ("rvec", "rotation_vector"),
+    "t": ("t", "tvec", "T", "translation", "translation_vector"),
+    "width": ("width", "image_width"),
+    "height": ("height", "image_height"),
+    "image_size": ("image_size", "imageSize"),
+}
+
+
 def _numbers(value, what: str) -> np.ndarray:
-    """``value`` (a number or nested lists of numbers) as float64; InputError naming ``what`` otherwise."""
+    """``value`` (a number, nested lists of numbers, or an OpenCV/ROS matrix ``{rows, cols, data}``) as
+    float64; InputError naming ``what`` otherwise."""
+    if isinstance(value, dict) and "data" in value:  # ROS camera_info / FileStorage matrix as plain YAML
+        data = _numbers(value["data"], what).reshape(-1)
+        rows, cols = value.get("rows"), value.get("cols")
+        if isinstance(rows, int) and isinstance(cols, int):
+            if rows * cols != data.size:
+                raise InputError(f"{what}: {rows}x{cols} matrix with {data.size} values")
+            return data.reshape(rows, cols)
+        return data
+    if isinstance(value, np.ndarray):
+        return value.astype(np.float64)
+
     def bad(v) -> bool:
         return isinstance(v, (str, bytes, bool, dict)) or v is None
 
@@ -445,48 +496,148 @@ def _numbers(value, what: str) -> np.ndarray:
         raise InputError(f"{what} must be a number or a (nested) list of numbers of one shape") from None
 
 
-def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
-    """Cameras from a JSON or YAML file (OpenCV K, dist, R or rvec, t, width, height per camera).
+def is_opencv_storage(file: Path) -> bool:
+    """An OpenCV ``cv2.FileStorage`` file (``%YAML:1.0`` / ``%YAML 1.2`` header with ``!!opencv-``
+    tags, or ``<opencv_storage>`` XML), which plain YAML parsers refuse."""
+    try:
+        head = file.read_bytes()[:4096].decode("utf-8", errors="replace")
+    except OSError:
+        return False
+    return (head.lstrip().startswith("%YAML") or "!!opencv-" in head or "<opencv_storage>" in head
+            or file.suffix.lower() == ".xml")
 
-    Accepted layouts: ``{"cameras": {name: {...}}}``, ``{"cameras": [{"name": ..., ...}]}`` or a top-level
-    ``{name: {...}}``. ``K`` may be given as ``fx, fy, cx, cy``; ``image_size: [w, h]`` instead of
-    width/height; an optional top-level ``units`` (cm, mm, m) scales ``t`` (default: ``units`` argument).
+
+def read_opencv_storage(file: Path) -> dict:
+    """The content of a ``cv2.FileStorage`` YAML/XML file as plain Python (matrices as numpy arrays),
+    read by OpenCV itself. OpenCV's own log line about an unreadable file is silenced: the user gets
+    liplab's one-line error instead."""
+    import cv2
+
+    def value(node):
+        if node.isMap():
+            keys = node.keys()
+            if {"rows", "cols", "data"} <= set(keys):
+                m = node.mat()
+                if m is None:
+                    raise InputError(f"{file}: matrix {keys} cannot be read")
+                return np.asarray(m, dtype=np.float64)
+            return {k: value(node.getNode(k)) for k in keys}
+        if node.isSeq():
+            return [value(node.at(i)) for i in range(node.size())]
+        if node.isInt():
+            return int(node.real())
+        if node.isReal():
+            return float(node.real())
+        if node.isString():
+            return node.string()
+        return None
+
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        try:
+            fs = cv2.FileStorage(str(file), cv2.FILE_STORAGE_READ)
+        except Exception as err:  # noqa: BLE001 - cv2.error (parse errors come wrapped in a SystemError)
+            cause = err.__cause__ if err.__cause__ is not None else err
+            msg = " ".join(str(cause).split())
+            msg = msg.split("error: ", 1)[-1] if "error: " in msg else msg
+            raise InputError(f"{file} is not a readable OpenCV FileStorage file ({msg[:160]})") from None
+        if not fs.isOpened():
+            raise InputError(f"{file} is not a readable OpenCV FileStorage file (OpenCV cannot open it)")
+        try:
+            root = fs.root()
+            data = value(root) if root.isMap() else None
+        finally:
+            fs.release()
+    finally:
+        cv2.utils.logging.setLogLevel(level)
+    if not isinstance(data, dict) or not data:
+        raise InputError(f"{file}: the OpenCV FileStorage file holds no camera parameters")
+    return data
+
+
+def _camera_entries(data: dict, file: Path, camera: str | None) -> list[dict]:
+    """The per-camera parameter mappings of a camera file's content (see :func:`read_camera_file`)."""
+    def is_camera(d) -> bool:
+        return isinstance(d, dict) and any(k in d for k in CAMERA_KEYS["K"] + ("fx",))
+
+    if "cameras" in data:
+        entries = data["cameras"]
+    elif is_camera(data):  # one camera at the top level (OpenCV's calibration sample, ROS camera_info)
+        entries = [dict(data)]
+        if camera is not None:
+            entries[0]["name"] = camera
+        elif "name" not in data:
+            entries[0]["name"] = str(data.get("camera_name") or "mono")
+    else:
+        entries = {k: v for k, v in data.items() if k not in ("units", "pixel_centre")}
+    if isinstance(entries, dict):
+        entries = [dict(v, name=v.get("name", k)) if isinstance(v, dict) else {"name": k, "_bad": True}
+                   for k, v in entries.items()]
+    if not isinstance(entries, list) or not entries:
+        raise InputError(f"{file}: no cameras found")
+    return entries
+
+
+def read_camera_file(file: str | os.PathLike, *, units: str = "cm", pixel_centre: str | None = None,
+                     camera: str | None = None, info: dict | None = None) -> list:
+    """Cameras from a JSON, YAML or OpenCV FileStorage (YAML/XML) file (K, dist, R or rvec, t, image size).
+
+    Accepted layouts: ``{"cameras": {name: {...}}}``, ``{"cameras": [{"name": ..., ...}]}``, a top-level
+    ``{name: {...}}``, or one camera at the top level (OpenCV's ``camera_matrix``,
+    ``distortion_coefficients``, ``image_width``, ``image_height``; named ``camera`` or ``mono``).
+    Parameter names and their aliases: :data:`CAMERA_KEYS`; ``K`` may be given as ``fx, fy, cx, cy``;
+    missing ``R``/``t`` put the camera at the world origin (x_cam = X). An optional top-level ``units``
+    (mm, cm, dm, m) scales ``t`` (default: ``units`` argument).
+
+    Pixel centres: OpenCV puts the centre of the first pixel at (0, 0), liplab at (0.5, 0.5)
+    (:class:`liplab.camera.PinholeCamera`, the renderer and the landmark sources all use +0.5). With
+    ``pixel_centre = "opencv"`` (the default for every camera file, which normally comes from an OpenCV
+    calibration) the principal point is moved by +0.5 px on import, so a point projects onto the same
+    image content in both conventions. ``pixel_centre`` (argument, else a top-level ``pixel_centre`` key
+    of the file) ``"liplab"`` imports K as it is. ``info`` (a dict) receives the convention applied.
     """
     from liplab.camera import PinholeCamera
 
     file = Path(file)
     if not file.is_file():
         raise InputError(f"camera file not found: {file}")
-    text = file.read_text(errors="replace")
-    try:
-        if file.suffix.lower() == ".json":
-            data = json.loads(text)
-        elif file.suffix.lower() in (".yaml", ".yml"):
-            import yaml
+    suffix = file.suffix.lower()
+    if suffix not in (".json", ".yaml", ".yml", ".xml"):
+        raise InputError(f"{file}: camera files must be .json, .yaml, .yml or .xml (OpenCV FileStorage)")
+    if suffix != ".json" and is_opencv_storage(file):
+        data = read_opencv_storage(file)
+    else:
+        text = file.read_text(errors="replace")
+        try:
+            if suffix == ".json":
+                data = json.loads(text)
+            else:
+                import yaml
 
-            data = yaml.safe_load(text)
-        else:
-            raise InputError(f"{file}: camera files must be .json, .yaml or .yml")
-    except InputError:
-        raise
-    except Exception as err:  # noqa: BLE001 - json/yaml syntax errors
-        raise InputError(f"{file} is not valid {file.suffix[1:].upper()} ({' '.join(str(err).split())[:120]})") from None
+                data = yaml.safe_load(text)
+        except Exception as err:  # noqa: BLE001 - json/yaml syntax errors
+            raise InputError(f"{file} is not valid {suffix[1:].upper()} ({' '.join(str(err).split())[:120]})") from None
     if not isinstance(data, dict):
         raise InputError(f"{file}: expected a mapping of cameras")
     units = str(data.get("units", units))
     scale = _unit_scale(units)
-    entries = data.get("cameras", {k: v for k, v in data.items() if k != "units"})
-    if isinstance(entries, dict):
-        entries = [dict(v, name=v.get("name", k)) if isinstance(v, dict) else {"name": k, "_bad": True}
-                   for k, v in entries.items()]
-    if not isinstance(entries, list) or not entries:
-        raise InputError(f"{file}: no cameras found")
+    centre = pixel_centre if pixel_centre is not None else str(data.get("pixel_centre", "opencv"))
+    if centre not in PIXEL_CENTRES:
+        raise InputError(f"{file}: unknown pixel centre convention {centre!r}: use opencv or liplab")
+    shift = 0.5 if centre == "opencv" else 0.0
+    if info is not None:
+        info["pixel_centre"] = centre
+    entries = _camera_entries(data, file, camera)
     cams = []
     for i, e in enumerate(entries):
         if not isinstance(e, dict) or e.get("_bad"):
             raise InputError(f"{file}: camera #{i + 1} is not a mapping of parameters")
         name = str(e.get("name", f"cam{i}"))
         where = f"{file}: camera {name}"
+
+        def find(param, _e=e):
+            return next((k for k in CAMERA_KEYS[param] if k in _e), None)
 
         def get(key, shape=None, _e=e, _where=where):
             if key not in _e:
@@ -498,33 +649,40 @@ def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
                 arr = arr.reshape(shape)
             return arr
 
-        if "K" in e:
-            K = get("K", (3, 3))
+        if find("K"):
+            K = get(find("K"), (3, 3))
         elif all(k in e for k in ("fx", "fy", "cx", "cy")):
             fx, fy, cx, cy = (get(k, (1,))[0] for k in ("fx", "fy", "cx", "cy"))
             K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
         else:
-            raise InputError(f"{where}: missing key 'K' (or fx, fy, cx, cy)")
-        if "R" in e:
-            R = get("R", (3, 3))
-        elif "rvec" in e:
+            raise InputError(f"{where}: missing key 'K' (or camera_matrix, or fx, fy, cx, cy)")
+        K = K.copy()
+        K[0, 2] += shift
+        K[1, 2] += shift
+        if find("R"):
+            R = get(find("R"), (3, 3))
+        elif find("rvec"):
             import cv2
 
-            rvec = get("rvec", (3,))
+            rvec = get(find("rvec"), (3,))
             if not np.isfinite(rvec).all():
                 raise InputError(f"{where}: 'rvec' has NaN or Inf values")
             R = cv2.Rodrigues(rvec)[0]
+        elif find("t"):
+            raise InputError(f"{where}: has a translation but no rotation (add 'R' or 'rvec')")
         else:
-            raise InputError(f"{where}: missing key 'R' (or 'rvec')")
-        t = get("t", (3,)) * scale
-        if "image_size" in e:
-            width, height = get("image_size", (2,))
+            R = np.eye(3)
+        t = get(find("t"), (3,)) * scale if find("t") else np.zeros(3)
+        if find("image_size"):
+            width, height = get(find("image_size"), (2,))
+        elif find("width") and find("height"):
+            width, height = get(find("width"), (1,))[0], get(find("height"), (1,))[0]
         else:
-            width, height = get("width", (1,))[0], get("height", (1,))[0]
+            raise InputError(f"{where}: missing key 'width'/'height' (or image_width/image_height, image_size)")
         for key, v in (("width", width), ("height", height)):
             if not np.isfinite(v) or v != int(v) or not 0 < v <= 1_000_000:
                 raise InputError(f"{where}: {key} must be a positive whole number of pixels, got {v:g}")
-        dist = get("dist") if "dist" in e else np.zeros(5)
+        dist = get(find("dist")) if find("dist") else np.zeros(5)
         try:
             cams.append(PinholeCamera(K=K, R=R, t=t, width=int(width), height=int(height), dist=dist.reshape(-1),
                                       name=name))
@@ -539,13 +697,18 @@ def read_camera_file(file: str | os.PathLike, *, units: str = "cm") -> list:
 @_one_writer
 def convert_cameras(file: str | os.PathLike, *, dataset, subject: str, take: str, fps: float | None = None,
                     start: int | None = None, add: bool = False, overwrite: bool = False,
-                    units: str = "cm") -> Summary:
-    """A JSON/YAML camera file -> calibrated cameras of a take."""
+                    units: str = "cm", pixel_centre: str | None = None, camera: str | None = None) -> Summary:
+    """A JSON/YAML/OpenCV FileStorage camera file -> calibrated cameras of a take (:func:`read_camera_file`)."""
     from liplab.dataset._layer import check_identifier
 
+    if pixel_centre is not None and pixel_centre not in PIXEL_CENTRES:
+        raise InputError(f"unknown pixel centre convention {pixel_centre!r}: use opencv or liplab")
+    if camera is not None:
+        check_identifier(camera, "camera name")
     rules = dict(fps=fps, start=start, add=add, overwrite=overwrite)
     existing_take(dataset, subject, take, **rules)
-    cams = read_camera_file(file, units=units)
+    info: dict = {}
+    cams = read_camera_file(file, units=units, pixel_centre=pixel_centre, camera=camera, info=info)
     for c in cams:
         check_identifier(c.name, "camera name")
     t, previous = target_take(dataset, subject, take, **rules)
@@ -564,7 +727,9 @@ def convert_cameras(file: str | os.PathLike, *, dataset, subject: str, take: str
         t.write_camera(c)
     t.save()
     s = Summary(t.path)
-    s.add(f"wrote {len(cams)} camera(s) {', '.join(c.name for c in cams)} from {file} into {t.path}")
+    how = ("principal points moved by +0.5 px from OpenCV's pixel centres to liplab's"
+           if info["pixel_centre"] == "opencv" else "K as given: pixel centres already at +0.5 (liplab)")
+    s.add(f"wrote {len(cams)} camera(s) {', '.join(c.name for c in cams)} from {file} into {t.path} ({how})")
     return s
 
 
@@ -605,10 +770,11 @@ def export_mesh(take: Take, which: str, out: str | os.PathLike, *, fmt: str | No
     out.mkdir(parents=True, exist_ok=True)
     writer = write_obj if fmt == "obj" else write_ply
     prefix = which.replace("/", "_")
+    uv = take.read_uv(which)  # kept: an artist's head comes back with its texture layout
     for i in progress(range(len(points)), desc=f"write {fmt.upper()}", total=len(points)):
         frame = first + i
-        writer(out / f"{prefix}_{frame:06d}.{fmt}", points[i], faces,
+        writer(out / f"{prefix}_{frame:06d}.{fmt}", points[i], faces, uv=uv,
                comment=f"liplab take {take.name} {which} frame {frame} (cm)")
-    s.add(f"wrote {which} of take {take.name}: {len(points)} {fmt.upper()} files ({points.shape[1]} vertices) "
-          f"to {out}")
+    s.add(f"wrote {which} of take {take.name}: {len(points)} {fmt.upper()} files ({points.shape[1]} vertices"
+          f"{', with UVs' if uv is not None else ''}) to {out}")
     return s

@@ -17,8 +17,9 @@ STAGES = [
 ]
 
 
-def describe_take(take) -> dict:
-    """Frame count, fps, meshes (topology), cameras (size, focal, assets), per-frame data, stages present."""
+def describe_take(take, entry=None) -> dict:
+    """Frame count, fps, meshes (topology), cameras (size, focal, assets), per-frame data, stages present;
+    with ``entry`` (the take's :class:`~liplab.dataset.manifest.TakeEntry`) its role and condition."""
     meshes = {}
     for which in take.meshes():
         faces = take.read_faces(which)
@@ -56,8 +57,17 @@ def describe_take(take) -> dict:
         "correct": any(w.startswith("Corrected/") for w in meshes),
     }
     cats = take.categories()
-    out = {"path": str(take.path), "frames": take.num_frames, "fps": take.fps, "start": take.start,
-           "end": take.end, "meshes": meshes, "cameras": cameras, "frame_data": frame_data, "stages": stages}
+    out = {"path": str(take.path)}
+    if entry is not None:
+        out.update(role=entry.role, condition=entry.condition)
+    out.update({"frames": take.num_frames, "fps": take.fps, "start": take.start, "end": take.end, "meshes": meshes,
+                "cameras": cameras, "frame_data": frame_data, "stages": stages})
+    try:
+        out["tattooed"] = bool(take.read_attribute("", "tattooed"))
+    except InputError:
+        out["tattooed"] = False
+    if take.subject is not None:
+        out["labels"] = (take.subject.dir / "labels" / f"{take.name}.json").is_file()
     if cats is not None:
         out["categories"] = {c: cats.count(c) for c in sorted(set(cats))}
     return out
@@ -69,47 +79,71 @@ def _mp(which):
     return mesh_path(which)
 
 
-def describe_subject(subj) -> dict:
-    out = {"name": subj.name, "reference": None, "array_groups": subj.array_groups(), "takes": {}}
+def describe_subject(subj, manifest=None) -> dict:
+    manifest = manifest if manifest is not None else subj.dataset.manifest()
+    entry = manifest.subjects.get(subj.name)
+    out = {"name": subj.name, "train": bool(entry.train) if entry else None, "reference": None,
+           "array_groups": subj.array_groups(), "takes": {}}
     if subj.has_reference():
         ref = subj.read_reference()
         out["reference"] = {"vertices": int(len(ref["points"])), "triangles": int(len(ref["faces"])),
                             "landmarks": None if ref["landmarks"] is None else int(len(ref["landmarks"])),
                             "mouth_mask": ref["mouth_mask"] is not None}
     for name in subj.takes():
+        entry = manifest.takes.get((subj.name, name))
         try:
-            out["takes"][name] = describe_take(subj.take(name))
+            out["takes"][name] = describe_take(subj.take(name), entry)
         except InputError as err:
-            out["takes"][name] = {"error": str(err)}
+            out["takes"][name] = {"error": str(err), **({"role": entry.role} if entry else {})}
     return out
 
 
-def describe(path: str | Path) -> dict:
-    """Description of a dataset folder, a subject folder or a take file."""
-    from liplab.dataset import Dataset, Take
+def describe(path: str | Path, *, camera: str = "mono") -> dict:
+    """Description of a dataset folder, a subject folder or a take, named as
+    :func:`liplab.dataset.select.resolve_target` accepts (``DATASET[/SUBJECT[/TAKE[.usdc]]]``).
 
-    path = Path(path)
-    if not path.exists():
-        raise InputError(f"not found: {path}")
-    if path.is_file() and path.suffix == ".usdc":
-        return {"take": describe_take(Take.open(path))}
-    if path.is_file() and path.name == "subject.usda":
-        path = path.parent
-    elif path.is_file() and path.name != "dataset.usda":
+    A dataset's description also has its ``manifest`` (stored or derived) and the ``pipeline``: what
+    each stage still needs and the command that supplies it (:mod:`liplab.dataset.readiness`)."""
+    from liplab.dataset import Dataset, Take
+    from liplab.dataset import manifest as mf
+    from liplab.dataset.readiness import pipeline
+    from liplab.dataset.select import resolve_target
+
+    kind, path = resolve_target(path)
+    if kind == "usd":
         raise InputError(f"{path} is not a dataset folder, a subject folder or a take file (.usdc)")
-    if path.is_dir() and (path / "subject.usda").is_file() and (path.parent / "dataset.usda").is_file():
+    if kind == "take":
+        take = Take.open(path)
+        entry = None
+        if take.subject is not None:
+            entry = take.subject.dataset.manifest().takes.get((take.subject.name, take.name))
+        return {"take": describe_take(take, entry)}
+    if kind == "subject":
+        if not (path.parent / "dataset.usda").is_file():
+            raise InputError(f"{path} is a subject folder outside a dataset (no {path.parent / 'dataset.usda'})")
         ds = Dataset.open(path.parent)
         return {"dataset": str(ds.root), "subjects": {path.name: describe_subject(ds.subject(path.name))}}
     ds = Dataset.open(path)
-    return {"dataset": str(ds.root), "provenance": ds.provenance,
-            "recipe": (ds.recipe_text or "").strip().splitlines()[0] if ds.recipe_text else None,
-            "subjects": {s: describe_subject(ds.subject(s)) for s in ds.subjects()}}
+    manifest = ds.manifest()
+    out = {"dataset": str(ds.root), "provenance": ds.provenance,
+           "recipe": (ds.recipe_text or "").strip().splitlines()[0] if ds.recipe_text else None,
+           "manifest": {"stored": mf.read_stored(ds) is not None,
+                        "trainable": manifest.trainable_subjects(), "held_out": manifest.held_out_subjects(),
+                        "roles": {r: len(manifest.takes_with(r)) for r in mf.ROLES},
+                        "conditions": manifest.conditions()},
+           "subjects": {s: describe_subject(ds.subject(s), manifest) for s in ds.subjects()}}
+    out["pipeline"] = [st.as_dict() for st in pipeline(out, ds.root, camera)]
+    return out
 
 
 def format_take(name: str, d: dict, indent: str = "  ") -> list[str]:
     if "error" in d:
-        return [f"{indent}take {name}: ERROR {d['error']}"]
-    lines = [f"{indent}take {name}: {d['frames']} frames at {d['fps']:g} fps (time codes {d['start']}..{d['end']})"]
+        return [f"{indent}take {name}{' [' + d['role'] + ']' if d.get('role') else ''}: ERROR {d['error']}"]
+    role = ""
+    if d.get("role"):
+        role = f" [{d['role']}" + (f", {d['condition']}" if d.get("condition") else "") + "]"
+    lines = [f"{indent}take {name}{role}: {d['frames']} frames at {d['fps']:g} fps "
+             f"(time codes {d['start']}..{d['end']})"]
     for which, m in d["meshes"].items():
         extra = f"  [{', '.join(d['frame_data'][which])}]" if which in d["frame_data"] else ""
         lines.append(f"{indent}  mesh {which}: {m['vertices']} vertices, {m['triangles']} triangles, "
@@ -145,13 +179,28 @@ def format_description(d: dict) -> str:
     lines.append(f"dataset {d['dataset']}: {len(d['subjects'])} subject(s)")
     if d.get("recipe"):
         lines.append(f"  recipe: {d['recipe']}")
+    m = d.get("manifest")
+    if m:
+        roles = ", ".join(f"{n} {r}" for r, n in m["roles"].items() if n)
+        src = "stored in dataset.usda" if m["stored"] else \
+            "derived from take attributes and names (liplab convert manifest stores one)"
+        lines.append(f"  manifest ({src}): trainable {', '.join(m['trainable']) or 'none'}; held out "
+                     f"{', '.join(m['held_out']) or 'none'}; takes: {roles or 'none'}"
+                     + (f"; conditions {', '.join(m['conditions'])}" if m["conditions"] else ""))
     for name, s in d["subjects"].items():
         ref = s["reference"]
         ref_s = (f"reference {ref['vertices']} vertices, {ref['triangles']} triangles"
                  + (f", {ref['landmarks']} landmarks" if ref["landmarks"] else "")
                  + (", mouth mask" if ref["mouth_mask"] else "")) if ref else "no reference capture"
         groups = f"; arrays: {', '.join(s['array_groups'])}" if s["array_groups"] else ""
-        lines.append(f"subject {name}: {len(s['takes'])} take(s); {ref_s}{groups}")
+        train = {True: " (trainable)", False: " (held out)"}.get(s.get("train"), "")
+        lines.append(f"subject {name}{train}: {len(s['takes'])} take(s); {ref_s}{groups}")
         for tname, t in s["takes"].items():
             lines += format_take(tname, t)
+    if d.get("pipeline"):
+        from liplab.dataset.readiness import Stage, format_stages
+
+        stages = [Stage(p["stage"], p["needs"], p["command"], p["missing"], p["of"], p.get("note", ""))
+                  for p in d["pipeline"]]
+        lines += format_stages(stages)
     return "\n".join(lines) + "\n"

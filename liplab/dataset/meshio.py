@@ -188,7 +188,130 @@ def read_ply(path: str | os.PathLike) -> MeshFile:
         tuv = np.asarray(mesh.triangle_uvs, dtype=np.float32)
         if len(tuv) == 3 * len(faces):
             uv = tuv.reshape(-1, 3, 2)
+    if uv is None:  # Open3D 0.20 reads no PLY texture coordinates: read them here
+        uv = _ply_uv(path, faces)
     return MeshFile(points=pts, faces=faces.astype(np.int32), uv=uv, triangulated=int(len(faces) > nf))
+
+
+# PLY scalar types -> numpy (the spec's names and the sized aliases)
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+# per-vertex texture coordinate names in use (MeshLab, Blender, Assimp, PCL)
+_PLY_VERTEX_UV = (("s", "t"), ("u", "v"), ("texture_u", "texture_v"), ("texture_s", "texture_t"))
+
+
+def _ply_layout(path: Path):
+    """(format, [(element, count, [(property, type | ("list", count type, item type))])], body offset)."""
+    data = path.read_bytes()
+    end = data.find(b"end_header")
+    if end < 0:
+        raise InputError(f"{path}: PLY header is truncated or corrupt")
+    body = data.index(b"\n", end) + 1
+    fmt, elements = None, []
+    for line in data[:end].decode("latin-1").splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "format":
+            fmt = parts[1]
+        elif parts[0] == "element" and len(parts) == 3:
+            elements.append((parts[1], int(parts[2]), []))
+        elif parts[0] == "property" and elements:
+            if parts[1] == "list" and len(parts) == 5:
+                elements[-1][2].append((parts[4], ("list", parts[2], parts[3])))
+            elif len(parts) == 3:
+                elements[-1][2].append((parts[2], parts[1]))
+    return fmt, elements, data, body
+
+
+def _ply_uv(path: Path, faces: np.ndarray) -> np.ndarray | None:
+    """Texture coordinates of a PLY triangle mesh, per corner (T, 3, 2): per-vertex ``s t`` (or ``u v``,
+    ``texture_u texture_v``) or the per-face ``texcoord`` list MeshLab writes; None when it has none or
+    they cannot be matched to ``faces`` (polygons, whose triangulation order is Open3D's)."""
+    try:
+        fmt, elements, data, body = _ply_layout(path)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    props = {name: [p for p, _ in plist] for name, _, plist in elements}
+    vertex_uv = next((pair for pair in _PLY_VERTEX_UV if set(pair) <= set(props.get("vertex", []))), None)
+    if vertex_uv is None and "texcoord" not in props.get("face", []):
+        return None
+    try:
+        records = _ply_records(fmt, elements, data, body, wanted=("vertex", "face"))
+    except (ValueError, KeyError, IndexError, TypeError):
+        records = None
+    if records is None:
+        warn(f"{path}: texture coordinates not read (faces with different corner counts in a binary PLY)")
+        return None
+    if vertex_uv is not None:
+        v = records["vertex"]
+        uv = np.stack([np.asarray(v[vertex_uv[0]], np.float32), np.asarray(v[vertex_uv[1]], np.float32)], axis=1)
+        if len(uv) > int(faces.max(initial=-1)):
+            return uv[faces]
+        return None
+    tc = records["face"]["texcoord"]
+    idx = records["face"]["vertex_indices"]
+    if tc.ndim != 2 or tc.shape[1] != 6 or idx.ndim != 2 or idx.shape[1] != 3 or len(tc) != len(faces) \
+            or not np.array_equal(idx, faces):
+        return None
+    return tc.reshape(-1, 3, 2).astype(np.float32)
+
+
+def _ply_records(fmt, elements, data: bytes, body: int, wanted) -> dict | None:
+    """The records of the ``wanted`` elements of a PLY file as {element: {property: array}}; list
+    properties as 2-D arrays (every record must have the same list length, else None)."""
+    out = {}
+    if fmt == "ascii":
+        lines = data[body:].split(b"\n")
+        row = 0
+        for name, count, plist in elements:
+            if name not in wanted:
+                row += count
+                continue
+            cols: dict[str, list] = {p: [] for p, _ in plist}
+            for line in lines[row:row + count]:
+                tok = line.split()
+                i = 0
+                for p, typ in plist:
+                    if isinstance(typ, tuple):
+                        n = int(tok[i])
+                        cols[p].append([float(x) for x in tok[i + 1:i + 1 + n]])
+                        i += 1 + n
+                    else:
+                        cols[p].append(float(tok[i]))
+                        i += 1
+            row += count
+            try:
+                out[name] = {p: np.asarray(v, np.float64) for p, v in cols.items()}
+            except ValueError:  # ragged lists
+                return None
+        return out
+    order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
+    if order is None:
+        return None
+    offset = body
+    for name, count, plist in elements:
+        fields, pos = [], offset
+        for p, typ in plist:   # list lengths of the first record fix the layout of every record
+            if isinstance(typ, tuple):
+                ct, it = np.dtype(order + _PLY_TYPES[typ[1]]), np.dtype(order + _PLY_TYPES[typ[2]])
+                n = int(np.frombuffer(data, ct, 1, pos)[0]) if count else 0
+                fields += [(f"{p}__n", ct), (p, it, (n,))]
+                pos += ct.itemsize + n * it.itemsize
+            else:
+                dt = np.dtype(order + _PLY_TYPES[typ])
+                fields.append((p, dt))
+                pos += dt.itemsize
+        dtype = np.dtype(fields)
+        rec = np.frombuffer(data, dtype, count, offset)
+        for p, typ in plist:
+            if isinstance(typ, tuple) and count and np.any(rec[f"{p}__n"] != rec[f"{p}__n"][0]):
+                return None
+        if name in wanted:
+            out[name] = {p: rec[p] for p, _ in plist}
+        offset += dtype.itemsize * count
+    return out
 
 
 def read_mesh_file(path: str | os.PathLike, *, with_uv: bool = True, face_memo: dict | None = None) -> MeshFile:
@@ -253,32 +376,91 @@ def read_mesh_sequence(folder: str | os.PathLike, *, triangulate: bool = True
     return points, first.faces, first.uv, files
 
 
-def write_obj(path: str | os.PathLike, points: np.ndarray, faces: np.ndarray, *, comment: str = "",
+def corner_uv(uv, faces: np.ndarray) -> np.ndarray | None:
+    """Texture coordinates as per-corner (T, 3, 2), from (V, 2) per vertex or (T, 3, 2) per corner."""
+    if uv is None:
+        return None
+    uv = np.asarray(uv, dtype=np.float32)
+    faces = np.asarray(faces)
+    if uv.ndim == 2 and uv.shape[1] == 2:
+        return uv[faces]
+    if uv.shape == (len(faces), 3, 2):
+        return uv
+    raise InputError(f"uv must be (V, 2) or (T, 3, 2), got {uv.shape}")
+
+
+def vertex_uv(uv_corner: np.ndarray, faces: np.ndarray, n_vertices: int) -> np.ndarray | None:
+    """(V, 2) per-vertex texture coordinates when every corner of a vertex has the same ones (no seam),
+    else None (the UVs stay per corner)."""
+    flat_v = np.asarray(faces).reshape(-1)
+    flat_uv = uv_corner.reshape(-1, 2)
+    out = np.full((n_vertices, 2), np.nan, np.float32)
+    out[flat_v] = flat_uv
+    if np.isnan(out).any() or not np.array_equal(out[flat_v], flat_uv):
+        return None
+    return out
+
+
+def write_obj(path: str | os.PathLike, points: np.ndarray, faces: np.ndarray, *, uv=None, comment: str = "",
               overwrite: bool = True) -> Path:
-    """Write one OBJ (9 significant digits: float32 round-trips exactly), atomically."""
+    """Write one OBJ (9 significant digits: float32 round-trips exactly), atomically.
+
+    ``uv`` (per vertex (V, 2) or per corner (T, 3, 2)) is written as ``vt`` records, one per distinct
+    coordinate pair, and ``f v/vt`` faces; vertex order is kept either way.
+    """
     from liplab.io_utils import atomic_write_bytes
 
     buf = io.BytesIO()
     if comment:
         buf.write(f"# {comment}\n".encode())
     np.savetxt(buf, np.asarray(points, dtype=np.float32), fmt="v %.9g %.9g %.9g")
-    np.savetxt(buf, np.asarray(faces, dtype=np.int64) + 1, fmt="f %d %d %d")
+    f1 = np.asarray(faces, dtype=np.int64) + 1
+    cuv = corner_uv(uv, faces)
+    if cuv is None:
+        np.savetxt(buf, f1, fmt="f %d %d %d")
+    else:
+        table, inverse = np.unique(cuv.reshape(-1, 2), axis=0, return_inverse=True)
+        np.savetxt(buf, table, fmt="vt %.9g %.9g")
+        t1 = inverse.reshape(-1, 3) + 1
+        np.savetxt(buf, np.stack([f1, t1], axis=2).reshape(len(f1), 6), fmt="f %d/%d %d/%d %d/%d")
     return atomic_write_bytes(path, buf.getvalue(), overwrite=overwrite)
 
 
-def write_ply(path: str | os.PathLike, points: np.ndarray, faces: np.ndarray, *, comment: str = "",
+def write_ply(path: str | os.PathLike, points: np.ndarray, faces: np.ndarray, *, uv=None, comment: str = "",
               overwrite: bool = True) -> Path:
-    """Write one binary little-endian PLY with float32 vertices and int32 triangles, atomically."""
+    """Write one binary little-endian PLY with float32 vertices and int32 triangles, atomically.
+
+    ``uv``: per-vertex ``s t`` properties when every vertex has one coordinate pair (what Blender and
+    MeshLab read), else MeshLab's per-face ``texcoord`` list (6 floats per triangle, seams kept).
+    """
     from liplab.io_utils import atomic_write_bytes
 
     pts = np.ascontiguousarray(points, dtype="<f4")
-    tri = np.empty(len(faces), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
+    cuv = corner_uv(uv, faces)
+    per_vertex = vertex_uv(cuv, faces, len(pts)) if cuv is not None else None
+    vfields = [("p", "<f4", (3,))] + ([("st", "<f4", (2,))] if per_vertex is not None else [])
+    verts = np.empty(len(pts), dtype=vfields)
+    verts["p"] = pts
+    if per_vertex is not None:
+        verts["st"] = per_vertex
+    ffields = [("n", "u1"), ("idx", "<i4", (3,))]
+    if cuv is not None and per_vertex is None:
+        ffields += [("m", "u1"), ("tc", "<f4", (6,))]
+    tri = np.empty(len(faces), dtype=ffields)
     tri["n"] = 3
     tri["idx"] = faces
+    if "tc" in tri.dtype.names:
+        tri["m"] = 6
+        tri["tc"] = cuv.reshape(-1, 6)
     header = ["ply", "format binary_little_endian 1.0"]
     if comment:
         header.append(f"comment {comment}")
-    header += [f"element vertex {len(pts)}", "property float x", "property float y", "property float z",
-               f"element face {len(tri)}", "property list uchar int vertex_indices", "end_header"]
-    data = ("\n".join(header) + "\n").encode() + pts.tobytes() + tri.tobytes()
+    header += [f"element vertex {len(pts)}", "property float x", "property float y", "property float z"]
+    if per_vertex is not None:
+        header += ["property float s", "property float t"]
+    header += [f"element face {len(tri)}", "property list uchar int vertex_indices"]
+    if "tc" in tri.dtype.names:
+        header.append("property list uchar float texcoord")
+    header.append("end_header")
+    data = ("\n".join(header) + "\n").encode() + verts.tobytes() + tri.tobytes()
     return atomic_write_bytes(path, data, overwrite=overwrite)

@@ -35,6 +35,47 @@ def split_target(target: str | Path) -> tuple[Path, str | None, str | None]:
     raise InputError(f"{target}: not a liplab dataset (no dataset.usda here or up to two folders above)")
 
 
+def resolve_target(target: str | Path) -> tuple[str, Path]:
+    """What ``target`` names, as ``(kind, path)``: ``("dataset", folder)``, ``("subject", folder)``,
+    ``("take", file.usdc)`` or ``("usd", file)`` (another USD layer).
+
+    The forms ``info``, ``validate`` and ``export`` accept: ``DATASET``, ``DATASET/SUBJECT``,
+    ``DATASET/SUBJECT/TAKE`` with or without ``.usdc``, and a ``dataset.usda`` / ``subject.usda`` file.
+    """
+    p = Path(target)
+    if not p.exists():
+        as_take = Path(f"{p}.usdc")  # not with_suffix: take names may hold dots ("take.v2")
+        if p.suffix != ".usdc" and as_take.is_file():
+            return "take", as_take
+        if p.suffix == ".usdc":
+            raise InputError(f"take file not found: {target}")
+        # inside a dataset: say which subject or take it lacks, and what it has
+        from liplab.dataset.usd import Dataset
+
+        if (p.parent / "dataset.usda").is_file():
+            Dataset.open(p.parent).subject(p.name)
+        elif (p.parent.parent / "dataset.usda").is_file():
+            Dataset.open(p.parent.parent).subject(p.parent.name).take(p.name)
+        raise InputError(f"not found: {target} (expected DATASET, DATASET/SUBJECT or DATASET/SUBJECT/TAKE)")
+    if p.is_file():
+        if p.name == "dataset.usda":
+            return "dataset", p.parent
+        if p.name == "subject.usda":
+            return "subject", p.parent
+        if p.suffix == ".usdc":
+            return "take", p
+        if p.suffix in (".usd", ".usda", ".usdz"):
+            return "usd", p
+        raise InputError(f"{target} is not a dataset, subject folder, take or USD file")
+    if (p / "dataset.usda").is_file():
+        return "dataset", p
+    if (p / "subject.usda").is_file():
+        return "subject", p
+    if Path(f"{p}.usdc").is_file():
+        return "take", Path(f"{p}.usdc")
+    raise InputError(f"{target} is not a liplab dataset (no dataset.usda) or subject folder (no subject.usda)")
+
+
 def _patterns(spec: str | None) -> list[str] | None:
     if spec is None:
         return None

@@ -249,6 +249,20 @@ class Dataset:
         """(subject, take) pairs of the whole dataset."""
         return [(s, t) for s in self.subjects() for t in self.subject(s).takes()]
 
+    # ------------------------------------------------------------------ manifest (liplab.dataset.manifest)
+    def manifest(self):
+        """The dataset's :class:`~liplab.dataset.manifest.Manifest`: subjects (trainable or held out) and
+        every take's role and condition; derived from the takes where nothing is stored."""
+        from liplab.dataset import manifest
+
+        return manifest.derive(self, manifest.read_stored(self))
+
+    def set_manifest(self, manifest) -> None:
+        """Store ``manifest`` in ``dataset.usda`` (checked against the dataset first; atomic)."""
+        from liplab.dataset import manifest as mf
+
+        mf.write(self, manifest)
+
     def __repr__(self) -> str:
         return f"Dataset({self.root}, subjects={self.subjects()})"
 

@@ -66,7 +66,10 @@ def validate_path(path: str | Path, *, usd_validators: bool = True, deep: bool =
     path = Path(path)
     report = Report()
     if not path.exists():
-        raise InputError(f"nothing to validate: {path} does not exist")
+        if path.suffix != ".usdc" and Path(f"{path}.usdc").is_file():
+            path = Path(f"{path}.usdc")  # DATASET/SUBJECT/TAKE, as info and export take it
+        else:
+            raise InputError(f"nothing to validate: {path} does not exist")
     if path.is_dir() and (path / "dataset.usda").is_file():
         _validate_dataset(path, report, usd_validators, deep)
         found = debris.find(path)
@@ -130,6 +133,26 @@ def _validate_dataset(root: Path, report: Report, usd_validators: bool, deep: bo
     for d in sorted(p for p in root.iterdir() if p.is_dir() and (p / "subject.usda").is_file()):
         if d.name not in listed:
             report.warning(d, "subject folder is not listed in dataset.usda (add it with Dataset.add_subject)")
+    _check_manifest(ds, report)
+
+
+def _check_manifest(ds, report: Report) -> None:
+    """The stored manifest (liplab.dataset.manifest) is readable and names only takes that exist."""
+    from liplab.dataset import manifest as mf
+
+    where = ds.root / "dataset.usda"
+    try:
+        stored = mf.read_stored(ds)
+    except InputError as err:
+        report.error(where, str(err))
+        return
+    if stored is None:
+        return
+    try:
+        mf.check_against(stored, ds)
+    except InputError as err:
+        # a take deleted after its role was declared: the manifest ignores it, but say so
+        report.warning(where, f"{err} (the manifest ignores it; its next edit drops it)")
 
 
 def _validate_subject_dir(folder: Path, report: Report, usd_validators: bool, deep: bool) -> None:

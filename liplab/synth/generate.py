@@ -480,6 +480,12 @@ def generate(recipe_path: str | os.PathLike, out: str | os.PathLike, *, profile:
                 timer.seconds[k] = timer.seconds.get(k, 0.0) + v
         n_frames = sum(r["frames"] for r in results)
         remove_stale_temporaries(tmp)
+        # roles, not names: the manifest says what each take is for (liplab.dataset.manifest)
+        from liplab.dataset.manifest import Manifest, SubjectEntry, TakeEntry
+
+        ds.set_manifest(Manifest({s: SubjectEntry(bool(rec.subjects[s].train)) for s in chosen},
+                                 {(t.subject, t.name): TakeEntry(t.kind, t.lighting) for t in rec.takes
+                                  if t.subject in chosen}))
         total = time.perf_counter() - t_all
         prov = {"generator": "liplab.synth", "liplab_version": __version__, "recipe": Path(recipe_path).name,
                 "profile": profile, "seed": rec.seed, "frames": n_frames,

@@ -334,6 +334,53 @@ def _video(folder: Path, name: str = "clip.mp4") -> Path:
     return path
 
 
+def _landmarks(folder: Path, name: str = "lm.npz", points: int = 68, frames: int = F, scale: float = 1.0,
+               fmt: str = "npz") -> Path:
+    """2D landmarks of the tiny take (inside its 32x24 image unless ``scale`` > 1) as NPZ, CSV or a folder
+    of iBUG .pts files, with ``points`` per frame and ``frames`` rows."""
+    rng = np.random.default_rng(5)
+    lm = np.stack([rng.uniform(1, SIZE[0] - 1, (frames, points)), rng.uniform(1, SIZE[1] - 1, (frames, points))],
+                  axis=2) * scale
+    folder.mkdir(parents=True, exist_ok=True)
+    if fmt == "npz":
+        path = folder / name
+        with open(path, "wb") as fh:
+            np.savez(fh, landmarks=lm)
+        return path
+    if fmt == "csv":
+        header = ",".join([f"x_{i}" for i in range(points)] + [f"y_{i}" for i in range(points)])
+        rows = [",".join(f"{v:.3f}" for v in np.concatenate([f[:, 0], f[:, 1]])) for f in lm]
+        return _text(folder, name, header + "\n" + "\n".join(rows) + "\n")
+    target = folder / name
+    target.mkdir()
+    for i, f in enumerate(lm):
+        body = "\n".join(f"{x:.3f} {y:.3f}" for x, y in f)
+        (target / f"{i:03d}.pts").write_text(f"version: 1\nn_points: {points}\n{{\n{body}\n}}\n")
+    return target
+
+
+def _rig(folder: Path, name: str = "rig", variant: str = "ok", landmarks: bool | str = True) -> Path:
+    """A folder with neutral.obj (the tiny grid), shapes/ (two targets; ``variant = "mixed"``: the second has
+    one vertex fewer) and landmarks.txt (68 vertex indices; ``"range"``: 0..67, past the 12 vertices)
+    unless ``landmarks`` is false."""
+    from liplab.dataset.meshio import write_obj
+
+    target = folder / name
+    (target / "shapes").mkdir(parents=True)
+    pts, faces = grid_points(2), grid_faces()
+    write_obj(target / "neutral.obj", pts[0], faces)
+    write_obj(target / "shapes" / "a.obj", pts[1], faces)
+    if variant == "mixed":
+        keep = faces[(faces < 11).all(axis=1)]
+        write_obj(target / "shapes" / "b.obj", pts[1][:11], keep)
+    else:
+        write_obj(target / "shapes" / "b.obj", pts[1] * 1.01, faces)
+    if landmarks:
+        n = 68 if landmarks == "range" else 12
+        (target / "landmarks.txt").write_text("\n".join(str(i % n) for i in range(68)) + "\n")
+    return target
+
+
 GENERATORS = {"npz": _npz, "bytes": _bytes, "text": _text, "cameras": _cameras, "images": _images,
               "objs": _objs, "recipe": _recipe, "model": _model, "folder": _folder, "file": _file,
-              "video": _video}
+              "video": _video, "landmarks": _landmarks, "rig": _rig}
