@@ -192,3 +192,30 @@ def test_info_path_forms_agree(cli, quick_dataset):
         assert code == 0 and "validated 1 layer(s)" in out, out
     code, _, err = cli("export", quick_dataset / "S1", "--out", "/nonexistent/x.usdc")
     assert code == 2 and "export writes one take (DATASET/SUBJECT/TAKE" in err
+
+
+def test_concurrent_role_updates_lose_nothing(tmp_path):
+    """Two writers setting the roles of different takes at once (as two `convert --role` processes would)."""
+    import threading
+
+    names = [f"t{i:02d}" for i in range(16)]
+    ds = _dataset(tmp_path / "ds", {"A": names})
+    errors = []
+
+    def worker(part):
+        try:
+            d = Dataset.open(ds.root)
+            for n in part:
+                mf.update_take(d, "A", n, role="test", condition=f"c_{n}")
+        except Exception as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    threads = [threading.Thread(target=worker, args=(names[k::2],)) for k in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    stored = mf.read_stored(Dataset.open(ds.root))
+    assert {t for _, t in stored.takes} == set(names)
+    assert all(e == TakeEntry("test", f"c_{t}") for (_, t), e in stored.takes.items())

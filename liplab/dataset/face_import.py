@@ -389,9 +389,9 @@ def convert_tracker_model(neutral, *, blendshapes=None, landmarks=None, dataset=
     if landmarks is None:
         raise InputError("a tracker model needs its 68 landmarks: --landmarks FILE (68 vertex indices or 68 'x y z' lines)")
     idx, pts = read_landmarks(landmarks, len(V0), scale)
-    B, names = _shape_set(Path(blendshapes), V0, F0, scale, "blendshapes", ("targets", "blendshapes"))
     what = f"tracker model from {neutral.name}"
-    L, tri, bary, lm_text = _landmarks_on(V0, F0, idx, pts, what)
+    L, tri, bary, lm_text = _landmarks_on(V0, F0, idx, pts, what)   # before reading the (large) shape set
+    B, names = _shape_set(Path(blendshapes), V0, F0, scale, "blendshapes", ("targets", "blendshapes"))
     if identity is not None:
         K, _ = _shape_set(Path(identity), V0, F0, scale, "identity shapes", ("identity_targets", "identity_basis"))
         id_text = f"{len(K)} identity directions from {identity}"

@@ -282,13 +282,18 @@ def update_take(dataset, subject: str, take: str, *, role: str | None = None, co
     if role is not None:
         check_role(role)
     check_condition(condition)
+    from liplab.dataset._layer import folder_lock
+
     if take not in (dataset.subject(subject).takes() if subject in dataset.subjects() else []):
         raise InputError(f"dataset {dataset.root} has no take {subject}/{take}")
-    current = dataset.manifest().takes[(subject, take)]
-    stored = prune(read_stored(dataset) or Manifest(), dataset)
-    stored.takes[(subject, take)] = TakeEntry(role or current.role,
-                                              condition if condition is not None else current.condition)
-    dataset.set_manifest(stored)
+    # read, change and write under the dataset's lock (re-entered by write): two conversions setting the
+    # roles of two takes at once must not lose one of them
+    with folder_lock(dataset.root):
+        current = dataset.manifest().takes[(subject, take)]
+        stored = prune(read_stored(dataset) or Manifest(), dataset)
+        stored.takes[(subject, take)] = TakeEntry(role or current.role,
+                                                  condition if condition is not None else current.condition)
+        dataset.set_manifest(stored)
     return dataset.manifest()
 
 
@@ -420,9 +425,12 @@ def import_toml(file, dataset, *, replace: bool = False) -> tuple[Manifest, Mani
         text = file.read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise InputError(f"{file} is not a UTF-8 text file (expected a TOML manifest)") from None
+    from liplab.dataset._layer import folder_lock
+
     update = parse_toml(text, str(file))
-    before = dataset.manifest()
-    base = Manifest() if replace else prune(read_stored(dataset) or Manifest(), dataset)
     check_against(update, dataset)  # the file's own mistakes are named as such, before the merge
-    dataset.set_manifest(merge(base, update))
+    with folder_lock(dataset.root):
+        before = dataset.manifest()
+        base = Manifest() if replace else prune(read_stored(dataset) or Manifest(), dataset)
+        dataset.set_manifest(merge(base, update))
     return before, dataset.manifest()
