@@ -93,11 +93,12 @@ def pipeline(d: dict, root: Path, camera: str = "mono") -> list[Stage]:
           [(f"{s}/{t}", td) for s, t, td in _takes(d) if td.get("tattooed")],
           lambda i: "frameInpainted" in cam(i[1]).get("assets", {}))
     det = Path(root) / "detectors" / "detectors.json"
-    stage("contour detectors", f"trained lip contour detectors ({D}/detectors, the usual place)",
+    stage("contour detectors", f"trained lip contour detectors ({D}/detectors, where liplab reproduce puts them)",
           f"liplab contours train {D} --out {D}/detectors", [("dataset", None)], lambda i: det.is_file(),
-          note="" if det.is_file() else "looked for detectors/detectors.json in the dataset")
-    stage("contours", f"inner/outer lip contour maps of camera {camera}",
-          f"liplab contours detect {D} --models {D}/detectors", take_items,
+          note="" if det.is_file() else "looked for detectors/detectors.json in the dataset folder")
+    stage("contours", f"inner/outer lip contour maps of camera {camera} (every take but the reference)",
+          f"liplab contours detect {D} --models {D}/detectors",
+          [(f"{s}/{t}", td) for s, t, td in _takes(d, ("train", "test", "outdoor", "calibration"))],
           lambda i: "contours" in cam(i[1]).get("assets", {}))
     stage("track", "Coarse tracker meshes", f"liplab track {D}", take_items, lambda i: "Coarse" in i[1]["meshes"])
     stage("correspond", "the tracker<->HQ correspondence (array group 'correspondence')", f"liplab correspond {D}",
