@@ -98,6 +98,11 @@ def select_takes(target: str | Path, *, subjects: str | None = None, takes: str 
     all_subjects = ds.subjects()
     s_pats = [subj] if subj else _patterns(subjects)
     chosen_subjects = [s for s in all_subjects if s_pats is None or any(fnmatch.fnmatchcase(s, p) for p in s_pats)]
+    # a plain name (no pattern) that is not there is a typo to name, even when other names match
+    unknown = [p for p in (s_pats or []) if not any(c in p for c in "*?[") and p not in all_subjects]
+    if unknown:
+        raise InputError(f"dataset {ds.root} has no subject(s) {', '.join(unknown)} "
+                         f"(has: {', '.join(all_subjects) or 'none'})")
     if not chosen_subjects:
         raise InputError(f"no subject matches {','.join(s_pats)}; the dataset has {', '.join(all_subjects) or 'none'}")
     t_pats = [take] if take else _patterns(takes)
