@@ -421,3 +421,22 @@ def test_regions_need_ibug_order(quick_dataset):
         rg.regions(m.neutral, flipped)
     with pytest.raises(InputError, match=r"expected 68 3D landmarks \(68, 3\), got shape \(67, 3\)"):
         rg.regions(m.neutral, L[:67])
+
+
+def test_readme_capture_commands_parse():
+    """Every command of the README's "Your own capture" example is a valid command line."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    from liplab.cli import build_parser
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    part = text[text.index("## Your own capture"):]
+    block = re.search(r"```\n(.*?)```", part, re.S).group(1)
+    lines = [ln.split("  #")[0].strip() for ln in block.splitlines()]
+    lines = [ln for ln in lines if ln.startswith("liplab ")]
+    assert len(lines) >= 10 and any("convert tracker-model" in ln for ln in lines)
+    parser = build_parser()
+    for line in lines:
+        parser.parse_args(shlex.split(line)[1:])     # argparse exits (a test failure) on a bad line
