@@ -158,7 +158,8 @@ def plan_training(ds, *, labels_per_condition: int = 8, camera: str = "mono",
     for s in names:
         sub = ds.subject(s)
         takes = [(t, sub.take(t)) for t in sub.takes()]
-        kinds = {t: take_attr(tk, "kind") for t, tk in takes}
+        man = ds.manifest()            # roles, not names (derived from the take's kind when not stored)
+        kinds = {t: (man.role(s, t) if (s, t) in man.takes else None) for t, _ in takes}
         trains = any(k == "train" for k in kinds.values())
         for t, tk in takes:
             if camera not in tk.cameras():
@@ -416,11 +417,12 @@ def evaluate_dataset(root, models, *, camera: str = "mono", tol_px: float = 2.0,
     # Leave out whole takes that gave training frames: their other frames are near-duplicates.
     used = {tag.rsplit("/", 1)[0] for entry in index["conditions"].values() for tag in entry["frames"]}
     pools: dict[str, list[LabelledFrame]] = {}
+    man = ds.manifest()
     for s in ds.subjects():
         sub = ds.subject(s)
         for t in sub.takes():
             tk = sub.take(t)
-            if take_attr(tk, "kind") not in kinds or camera not in tk.cameras():
+            if (s, t) not in man.takes or man.role(s, t) not in kinds or camera not in tk.cameras():
                 continue
             if f"{s}/{t}" in used or (conditions is not None and take_condition(tk) not in conditions):
                 continue
@@ -477,11 +479,12 @@ def _evaluation_conditions(root, camera: str, kinds) -> list[str]:
 
     ds = Dataset.open(root)
     out = set()
+    man = ds.manifest()
     for s in ds.subjects():
         sub = ds.subject(s)
         for t in sub.takes():
             tk = sub.take(t)
-            if take_attr(tk, "kind") in kinds and camera in tk.cameras():
+            if (s, t) in man.takes and man.role(s, t) in kinds and camera in tk.cameras():
                 out.add(take_condition(tk))
     return sorted(out)
 

@@ -87,9 +87,9 @@ def select_takes(target: str | Path, *, subjects: str | None = None, takes: str 
                  kinds: tuple[str, ...] | None = None):
     """(dataset, [(subject, take_name), ...]) matching the target and the filters, in natural order.
 
-    ``kinds`` keeps only takes whose ``kind`` attribute (reference/train/test/outdoor, set by the
-    synthetic world; imported takes have none and are kept) is listed. Filters that match nothing
-    raise InputError naming what exists.
+    ``kinds`` keeps only takes whose role in the dataset's manifest (reference / train / test / outdoor
+    / calibration: :meth:`Dataset.manifest`, derived from the take's ``kind`` attribute or name when
+    no manifest is stored) is listed. Filters that match nothing raise InputError naming what exists.
     """
     from liplab.dataset import Dataset
 
@@ -106,20 +106,15 @@ def select_takes(target: str | Path, *, subjects: str | None = None, takes: str 
     if not chosen_subjects:
         raise InputError(f"no subject matches {','.join(s_pats)}; the dataset has {', '.join(all_subjects) or 'none'}")
     t_pats = [take] if take else _patterns(takes)
+    manifest = ds.manifest() if kinds is not None else None
     out = []
     for s in chosen_subjects:
         sub = ds.subject(s)
         for t in sub.takes():
             if t_pats is not None and not any(fnmatch.fnmatchcase(t, p) for p in t_pats):
                 continue
-            if kinds is not None:
-                tk = sub.take(t)
-                try:
-                    kind = tk.read_attribute("", "kind")
-                except InputError:
-                    kind = None
-                if kind is not None and kind not in kinds:
-                    continue
+            if kinds is not None and manifest.takes.get((s, t)) is not None and manifest.role(s, t) not in kinds:
+                continue
             out.append((sub, t))
     if not out:
         raise InputError(f"no take matches subjects {','.join(s_pats or ['*'])} and takes {','.join(t_pats or ['*'])}")

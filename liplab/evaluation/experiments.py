@@ -46,19 +46,22 @@ def load_true_embedding(ds, n_vertices: int):
 
 
 def train_subjects(ds) -> list[str]:
-    """Subjects with training takes."""
-    out = []
-    for s in ds.subjects():
-        if any(t.startswith("train_") for t in ds.subject(s).takes()):
-            out.append(s)
-    return out
+    """Subjects that may be trained on (the manifest's trainable subjects) and have training takes."""
+    man = ds.manifest()
+    with_takes = {s for s, _ in man.takes_with("train")}
+    return [s for s in man.trainable_subjects() if s in with_takes]
+
+
+def role_takes(ds, role: str, subjects=None) -> list[tuple[str, str]]:
+    """(subject, take) of a role (reference, train, test, outdoor, calibration), in dataset order."""
+    return ds.manifest().takes_with(role, subjects)
 
 
 def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, ModelSpec]:
     """PS per training subject, MS on all training subjects, GR leaving each one out."""
     subs = train_subjects(ds)
     if not subs:
-        raise InputError(f"{ds.root}: no subject has training takes (train_*)")
+        raise InputError(f"{ds.root}: no trainable subject has training takes (role train in the manifest)")
     specs = {"ms": ModelSpec(f"ms_{regressor}_{feature_set}", regressor, feature_set, tuple(subs))}
     for s in subs:
         specs[f"ps:{s}"] = ModelSpec(f"ps_{s}_{regressor}_{feature_set}", regressor, feature_set, (s,))
@@ -124,7 +127,7 @@ class Experiment:
             from liplab.correction import collect
 
             sub = self.ds.subject(subject)
-            pairs = [(sub, t) for t in sub.takes() if t.startswith("train_")]
+            pairs = [(sub, t) for _, t in role_takes(self.ds, "train", [subject])]
             self._train_data[key] = collect(self.ds, pairs, self._extractor(feature_set, rc), self.model,
                                             contexts=self.contexts)
         return self._train_data[key]
@@ -202,17 +205,16 @@ class Experiment:
         return V
 
 
-def test_takes(ds, subjects, pattern: str = "test_*") -> list[tuple[str, str]]:
+def test_takes(ds, subjects, pattern: str | None = None, *, role: str = "test") -> list[tuple[str, str]]:
+    """(subject, take) of the ``role`` takes (default: test) of ``subjects``, optionally narrowed
+    by a take-name ``pattern``."""
     import fnmatch
 
-    out = []
     for s in subjects:
         if s not in ds.subjects():
             raise InputError(f"the dataset has no subject {s}; it has {', '.join(ds.subjects())}")
-        for t in ds.subject(s).takes():
-            if fnmatch.fnmatchcase(t, pattern):
-                out.append((s, t))
-    return out
+    return [(s, t) for s, t in role_takes(ds, role, subjects)
+            if pattern is None or fnmatch.fnmatchcase(t, pattern)]
 
 
 METRIC_LABELS = {

@@ -115,7 +115,7 @@ def run_ladder(proto, ds, exp):
         raise ProtocolSkipped(f"{ds.root} has no known correspondence (truth/correspondence.npz): the ladder needs the "
                          "world's truth; run it on a synthetic dataset")
     subs = train_subjects(ds)
-    subjects = proto.get("test_subjects", subs)
+    subjects = proto.get("test_subjects") or subs
     _check_subjects(ds, subjects, "test subjects")
     specs = standard_specs(ds)
     ms = exp.get_model(specs["ms"])
@@ -152,7 +152,7 @@ def run_ladder(proto, ds, exp):
     mean_layer = Y_all.mean(axis=0)
 
     frames = []
-    for s, tname in test_takes(ds, subjects, proto.get("test_takes", "test_*")):
+    for s, tname in test_takes(ds, subjects, proto.get("test_takes")):
         tk = ds.subject(s).take(tname)
         td = exp.test_data(s, tname, "combined")
         ctx = exp.contexts[s]

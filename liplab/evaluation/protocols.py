@@ -255,11 +255,13 @@ def _header(proto, ds, seconds=None, exp=None):
 
 @protocol("table1", "test_subjects", "test_takes", "regressor", "features", "methods")
 def run_table1(proto, ds, exp):
-    subjects = proto.get("test_subjects", ["S1", "S2", "S3", "S4"])
+    from liplab.evaluation.experiments import train_subjects
+
+    subjects = proto.get("test_subjects") or train_subjects(ds)
     _check_subjects(ds, subjects, "test subjects")
     methods = proto.get("methods", ["base", "contour", "ps", "ms", "gr"])
     specs = standard_specs(ds, regressor=proto.get("regressor", "rbf"), feature_set=proto.get("features", "combined"))
-    pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
+    pairs = test_takes(ds, subjects, proto.get("test_takes"))
     err = collect_errors(exp, pairs, methods, specs)
     main = summary_table(err, methods)
     paper = proto.get("paper", {})
@@ -314,9 +316,9 @@ def run_features(proto, ds, exp, *, cv: bool):
         md = ["## Cross-validation error of the correction layer (RMS over held-out clips, leave-clips-out)", "",
               _md_table(t), "", proto.get("paper_note", "")]
         return "\n".join(md), t, None
-    subjects = proto.get("test_subjects", list(subs))
+    subjects = proto.get("test_subjects") or list(subs)
     _check_subjects(ds, subjects, "test subjects")
-    pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
+    pairs = test_takes(ds, subjects, proto.get("test_takes"))
     err = take_errors(exp, [(s, tk, ["base"], {f: specs[f] for f in fsets}, {}) for s, tk in pairs], {})
     methods = ["base"] + fsets
     t = summary_table(err, methods)
@@ -336,8 +338,8 @@ def run_affine_vs_rbf(proto, ds, exp):
     specs = {r: ModelSpec(f"ms_{r}_{f}", r, f, subs) for r in ("affine", "rbf")}
     rows = [_cv_rows(exp, specs[r]) for r in ("affine", "rbf")]
     cvt = pd.DataFrame([r for r in rows if r])
-    subjects = proto.get("test_subjects", list(subs))
-    pairs = test_takes(ds, subjects, proto.get("test_takes", "test_*"))
+    subjects = proto.get("test_subjects") or list(subs)
+    pairs = test_takes(ds, subjects, proto.get("test_takes"))
     err = take_errors(exp, [(s, tk, ["base"], {r: specs[r] for r in ("affine", "rbf")}, {}) for s, tk in pairs], {})
     t = summary_table(err, ["base", "affine", "rbf"])
     checks = ordering_checks(err, [("rbf", "<", "affine"), ("affine", "<", "base")])
@@ -389,15 +391,18 @@ def run_outdoor(proto, ds, exp):
 
     specs = standard_specs(ds)
     groups = []
-    for s in proto.get("outdoor_subjects", ["S4", "S6"]):
-        if s in ds.subjects():
-            groups += [(s, t, "outdoor") for t in ds.subject(s).takes() if t.startswith("outdoor_")]
+    man = ds.manifest()
+    # outdoor takes (another camera and light) of any subject; the test takes of held-out subjects
+    outdoor = proto.get("outdoor_subjects") or ds.subjects()
+    for s, t in man.takes_with("outdoor", [x for x in outdoor if x in ds.subjects()]):
+        groups.append((s, t, "outdoor"))
     trained = set(train_subjects(ds))
-    for s in proto.get("unseen_subjects", ["S5", "S6"]):
+    unseen = proto.get("unseen_subjects") or man.held_out_subjects()
+    for s in unseen:
         if s in ds.subjects():
             if s in trained:
                 raise InputError(f"protocol lists {s} as unseen but it has training takes")
-            groups += [(s, t, "unseen studio") for t in ds.subject(s).takes() if t.startswith("test_")]
+            groups += [(s, t, "unseen studio") for _, t in man.takes_with("test", [s])]
     if not groups:
         raise ProtocolSkipped("the dataset has none of the protocol's outdoor or unseen-subject takes")
     err = take_errors(exp, [(s, tk, ["base", "ms", "gr"] + (["ps"] if f"ps:{s}" in specs else []), {},
@@ -477,7 +482,7 @@ def run_synth(proto, ds, exp):
         C, cc = [], []
         for t in ds.subject(s).takes():
             p = ds.root / s / "truth" / f"{t}.npz"
-            if not t.startswith("train_") or not p.exists():
+            if ds.manifest().takes.get((s, t)) is None or ds.manifest().role(s, t) != "train" or not p.exists():
                 continue
             z = np.load(p, allow_pickle=False)
             C.append(z["controls"].astype(np.float64))
