@@ -27,16 +27,10 @@ CORE = ("liplab.geometry", "liplab.dataset")
 # The command-line entry point ``python -m liplab`` is the CLI by definition.
 ENTRY_POINTS = {("liplab.__main__", "liplab.cli")}
 
-# Imports in files other engineers are rewriting now (issue #15), each (importer, imported); every rule
+# Imports excused while a file is being rewritten, each (importer, imported); every rule
 # below is checked on the graph without these edges. Remove an entry when its import is gone: the test
 # fails on entries that no longer exist.
-ALLOWED_FOR_NOW: set[tuple[str, str]] = {
-    # closes the cycle protocols <-> ladder: protocols declares the ladder protocol (@protocol("ladder") imports
-    # ladder.run_ladder) and ladder uses protocols' table helpers (_check_subjects, _md_table, metrics_note,
-    # ordering_checks, summary_table, ProtocolSkipped). Fix: move those helpers into a module below both, or
-    # declare the ladder protocol in ladder.py.
-    ("liplab.evaluation.protocols", "liplab.evaluation.ladder"),
-}
+ALLOWED_FOR_NOW: set[tuple[str, str]] = set()
 
 
 def _module_name(path: Path) -> str:

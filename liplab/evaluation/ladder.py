@@ -33,6 +33,8 @@ import numpy as np
 import pandas as pd
 
 from liplab.errors import InputError
+from liplab.evaluation.registry import ProtocolSkipped, protocol
+from liplab.evaluation.tables import check_subjects, md_table, metrics_note, ordering_checks, summary_table
 from liplab.log import log
 
 RUNGS = {
@@ -102,21 +104,20 @@ def registration_table(ds, exp) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+@protocol("ladder", "test_subjects", "test_takes", "oracle_targets")
 def run_ladder(proto, ds, exp):
     from liplab.correction import canonical_tracker
     from liplab.geometry.poses import apply_pose
     from liplab.evaluation.experiments import frame_errors, standard_specs, test_takes, train_subjects
-    from liplab.evaluation.protocols import _check_subjects, _md_table, metrics_note, ordering_checks, summary_table
 
     emb = exp.true_embedding
     if emb is None:
-        from liplab.evaluation.protocols import ProtocolSkipped
 
         raise ProtocolSkipped(f"{ds.root} has no known correspondence (truth/correspondence.npz): the ladder needs the "
                          "world's truth; run it on a synthetic dataset")
     subs = train_subjects(ds)
     subjects = proto.get("test_subjects") or subs
-    _check_subjects(ds, subjects, "test subjects")
+    check_subjects(ds, subjects, "test subjects")
     specs = standard_specs(ds)
     ms = exp.get_model(specs["ms"])
     fx = ms.extractor_
@@ -198,16 +199,16 @@ def run_ladder(proto, ds, exp):
                                          ("oracle_features_true_targets", m_oracle_t)) if m is not None])
     md = [metrics_note(exp), "",
           "## The ladder (all test frames of " + ", ".join(subjects) + "; MS training set)", "",
-          _md_table(t[["method", "rung", "frames", "mean_cm", "ci95_lo_cm", "ci95_hi_cm", "vs_base_pct",
+          md_table(t[["method", "rung", "frames", "mean_cm", "ci95_lo_cm", "ci95_hi_cm", "vs_base_pct",
                        "true_mean_cm", "surface_mean_cm", "registration_mean_cm"]]), "",
-          "## Orderings (paired bootstrap, primary metric)", "", _md_table(checks), ""]
+          "## Orderings (paired bootstrap, primary metric)", "", md_table(checks), ""]
     for metric, p in piv.items():
-        md += [f"## By category — {metric} (mean cm)", "", _md_table(p.reset_index()), ""]
+        md += [f"## By category — {metric} (mean cm)", "", md_table(p.reset_index()), ""]
     md += ["## Networks (λ, σ, prototype spacing by leave-clips-out cross-validation on the training takes)", "",
-           _md_table(cv), "",
+           md_table(cv), "",
            "## Registration (§4.1) at the reference capture", "",
            "Distance between the HQ reference sampled through liplab's embedding and through the world's true "
            "correspondence (cm): the static error that every training target built through the embedding carries.",
-           "", _md_table(registration_table(ds, exp))]
+           "", md_table(registration_table(ds, exp))]
     table = pd.concat([t.assign(section="all"), cat.assign(section="category")], ignore_index=True)
     return "\n".join(md), table, err

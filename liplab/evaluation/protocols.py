@@ -1,4 +1,7 @@
-"""Evaluation protocols (``evaluation/*.toml``), run by ``liplab evaluate PROTOCOL --dataset DIR``.
+"""The paper's evaluation protocols (``liplab/data/protocols/*.toml``), run by ``liplab evaluate
+PROTOCOL --dataset DIR``: Table 1, Tables 2/3, affine vs RBF, hyperparameters, outdoor and unseen
+subjects, the synthetic world and the front end. The diagnosis ladder and the beyond-paper studies
+register themselves from their own modules (imported below).
 
 Each protocol writes ``reports/<name>.md`` (tables rendered from the CSV, the command that made
 them, the paper's published numbers beside ours where the paper has them) and ``reports/<name>.csv``.
@@ -13,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from dataclasses import dataclass
-from typing import Callable
-
 from liplab.errors import InputError
-from liplab.evaluation.experiments import (METRIC_COLUMNS, METRIC_LABELS, Experiment, ModelSpec, frame_errors,
-                                           standard_specs, test_takes)
-from liplab.evaluation.metrics import bootstrap_ci, paired_bootstrap
+from liplab.evaluation import ladder  # noqa: F401  (registers the ladder protocol)
+from liplab.evaluation.experiments import Experiment, ModelSpec, standard_specs, test_takes
+from liplab.evaluation.registry import (METHOD_LABELS, PROTOCOLS, ProtocolSkipped, load_protocol,  # noqa: F401
+                                        model_for, protocol, protocol_names)
+from liplab.evaluation.tables import (category_checks, check_subjects, collect_errors, fmt, header, md_table,
+                                      ordering_checks, shown, summary_table, take_errors)
 from liplab.io_utils import atomic_write_text
 from liplab.log import log
 
@@ -28,244 +31,20 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-def protocol_names() -> list[str]:
-    """The protocols liplab ships (``liplab evaluate all`` runs them in this order)."""
-    from liplab.resources import protocol_names as names
-
-    return names()
-#: keys every protocol TOML may have; a protocol declares its own on top (:func:`protocol`)
-COMMON_KEYS = frozenset({"protocol", "title", "description", "paper", "paper_note"})
-
-
-class ProtocolSkipped(InputError):
-    """The protocol cannot apply to this dataset (no truth, no outdoor takes, one subject only...):
-    reported as skipped with the reason, not as a failure."""
-
-
-@dataclass(frozen=True)
-class Protocol:
-    name: str
-    run: Callable
-    keys: frozenset
-
-
-PROTOCOLS: dict[str, Protocol] = {}
-
-
-def protocol(name: str, *keys: str):
-    """Declare a protocol runner ``fn(proto, ds, exp) -> (markdown, table, per-frame errors or None)``
-    and the TOML keys it reads."""
-    def register(fn):
-        PROTOCOLS[name] = Protocol(name, fn, COMMON_KEYS | frozenset(keys))
-        return fn
-    return register
-
-
-METHOD_LABELS = {"base": "Base (tracker)", "contour": "Contour (model-based)", "ps": "Ours (PS)",
-                 "ms": "Ours (MS)", "gr": "Ours (GR)"}
-
-
-def load_protocol(name_or_path: str) -> dict:
-    from liplab.resources import protocol_dir
-
-    p = Path(name_or_path)
-    if not p.suffix:
-        p = protocol_dir() / f"{name_or_path}.toml"
-    if not p.is_file():
-        raise InputError(f"protocol {name_or_path} not found; available: {', '.join(protocol_names())}")
-    try:
-        proto = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise InputError(f"{p}: not valid TOML ({err})") from None
-    if proto.get("protocol") not in PROTOCOLS:
-        raise InputError(f"{p}: protocol = {proto.get('protocol')!r} is not one of {', '.join(PROTOCOLS)}")
-    unknown = sorted(set(proto) - PROTOCOLS[proto["protocol"]].keys)
-    if unknown:
-        raise InputError(f"{p}: unknown key(s) {', '.join(unknown)} for protocol {proto['protocol']}")
-    proto.setdefault("title", proto["protocol"])
-    proto["_path"] = str(p)
-    return proto
-
-
-def _check_subjects(ds, subjects, what):
-    missing = [s for s in subjects if s not in ds.subjects()]
-    if missing:
-        raise InputError(f"protocol names {what} {', '.join(missing)} that the dataset lacks "
-                         f"(it has {', '.join(ds.subjects())})")
-
-
-def _fmt(m, s=None):
-    return f"{m:.3f}" if s is None else f"{m:.3f} ± {s:.3f}"
-
-
-def _md_table(df: pd.DataFrame) -> str:
-    cols = list(df.columns)
-    lines = ["| " + " | ".join(str(c) for c in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    for _, r in df.iterrows():
-        lines.append("| " + " | ".join(str(r[c]) for c in cols) + " |")
-    return "\n".join(lines)
-
-
-# ------------------------------------------------------------------------- method meshes
-def model_for(method: str, subject: str, specs: dict) -> ModelSpec | None:
-    """The model a learned method uses on a subject's takes: PS its own (None if it has no training
-    takes), MS the multi-person one, GR the one trained without the subject (for subjects never
-    trained on, GR is the MS model); None for base and contour."""
-    if method == "ps":
-        return specs.get(f"ps:{subject}")
-    if method == "ms":
-        return specs.get("ms")
-    if method == "gr":
-        ms = specs.get("ms")
-        return specs.get(f"gr:{subject}", ms if ms is not None and subject not in ms.subjects else None)
-    if method in ("base", "contour"):
-        return None
-    raise InputError(f"unknown method {method!r}; use base, contour, ps, ms, gr")
-
-
-def method_meshes(exp: Experiment, subject: str, take: str, methods: list[str], specs: dict, *,
-                  write: bool = True) -> dict[str, np.ndarray]:
-    """World meshes of each method on one test take (base = tracker, contour = model-based baseline)."""
-    tk = exp.ds.subject(subject).take(take)
-    out = {}
-    for m in methods:
-        if m == "base":
-            out[m] = tk.read_mesh("Coarse").astype(np.float64)
-        elif m == "contour":
-            if "Corrected/contour_baseline" in tk.meshes():
-                out[m] = tk.read_mesh("Corrected/contour_baseline").astype(np.float64)
-        else:
-            spec = model_for(m, subject, specs)
-            if spec is not None:
-                out[m] = exp.corrected(spec, subject, take, write=write)
-    return out
-
-
-def collect_errors(exp, pairs, methods, specs, *, surface=True) -> pd.DataFrame:
-    """Per-frame errors of ``methods`` on the test takes ``pairs`` (corrected meshes written to the takes)."""
-    return take_errors(exp, [(s, t, methods, {}, {}) for s, t in pairs], specs, surface=surface, write=True)
-
-
-def summary_table(err: pd.DataFrame, methods, *, by: str | None = None, seed: int = 0) -> pd.DataFrame:
-    """Mean ± std and bootstrap 95% interval of the primary metric (``error_cm``) per method (and
-    group), beside the means of every metric (true correspondence, surface, registration-based)."""
-    rows = []
-    err = err[err["tracked"]]
-    groups = [("all", err)] if by is None else [("all", err)] + list(err.groupby(by))
-    for g, sub in groups:
-        for m in methods:
-            rows_m = sub[sub["method"] == m]
-            v = rows_m["error_cm"].to_numpy()
-            v = v[np.isfinite(v)]
-            if v.size == 0:
-                continue
-            lo, hi = bootstrap_ci(v, seed=seed)
-            row = {(by or "group"): g, "method": m, "frames": int(v.size), "mean_cm": round(float(v.mean()), 4),
-                   "std_cm": round(float(v.std()), 4), "ci95_lo_cm": round(lo, 4), "ci95_hi_cm": round(hi, 4)}
-            for metric, col in METRIC_COLUMNS.items():
-                x = rows_m[col].to_numpy() if col in rows_m else np.array([np.nan])
-                row[f"{metric}_mean_cm"] = round(float(np.nanmean(x)), 4) if np.isfinite(x).any() else np.nan
-            rows.append(row)
-    return pd.DataFrame(rows)
-
-
-def ordering_checks(err: pd.DataFrame, claims: list[tuple[str, str, str]], *, column: str = "error_cm"
-                    ) -> pd.DataFrame:
-    """Paired bootstrap on the same frames for claims (a, relation, b): '<' or '<=' or 'within15%',
-    on the primary metric (``error_cm``) or another per-frame error column."""
-    err = err[err["tracked"]]
-    piv = err.pivot_table(index=["subject", "take", "frame"], columns="method", values=column)
-    rows = []
-    for a, rel, b in claims:
-        if a not in piv or b not in piv:
-            rows.append({"claim": f"{a} {rel} {b}", "holds": "not evaluated (method missing)"})
-            continue
-        ab = piv[[a, b]].dropna()
-        lo, hi, p = paired_bootstrap(ab[a].to_numpy(), ab[b].to_numpy())
-        ma, mb = ab[a].mean(), ab[b].mean()
-        if rel == "<":
-            holds = hi < 0
-        elif rel == "<=":
-            holds = lo <= 0 and ma <= mb * 1.0 + 1e-12 or hi < 0
-        else:  # within15%
-            holds = abs(ma - mb) <= 0.15 * mb
-        rows.append({"claim": f"{a} {rel} {b}", "mean_a_cm": round(ma, 4), "mean_b_cm": round(mb, 4),
-                     "diff_ci95_lo_cm": round(lo, 4), "diff_ci95_hi_cm": round(hi, 4),
-                     "holds": "yes" if holds else "no"})
-    return pd.DataFrame(rows)
-
-
-def category_checks(err: pd.DataFrame, methods, *, base: str = "base") -> pd.DataFrame:
-    """Per category: each method's mean difference to ``base`` on the same frames (primary metric)
-    with its paired-bootstrap 95% interval; 'worse' when the whole interval is above 0."""
-    err = err[err["tracked"]]
-    rows = []
-    for cat, sub in err.groupby("category"):
-        piv = sub.pivot_table(index=["subject", "take", "frame"], columns="method", values="error_cm")
-        for m in methods:
-            if m == base or m not in piv or base not in piv:
-                continue
-            ab = piv[[m, base]].dropna()
-            if len(ab) < 2:
-                continue
-            lo, hi, _ = paired_bootstrap(ab[m].to_numpy(), ab[base].to_numpy())
-            rows.append({"category": cat, "method": m, "frames": len(ab),
-                         "diff_cm": round(float((ab[m] - ab[base]).mean()), 4), "ci95_lo_cm": round(lo, 4),
-                         "ci95_hi_cm": round(hi, 4),
-                         "verdict": "worse" if lo > 0 else ("better" if hi < 0 else "not different")})
-    return pd.DataFrame(rows)
-
-
-# ------------------------------------------------------------------------------ protocols
-def _shown(path) -> str:
-    """``path`` relative to the working directory when it lies inside it (reports stay valid in a clone)."""
-    try:
-        return str(Path(path).resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
-
-
-def metrics_note(exp) -> str:
-    """What each error column of a report is (which metric is primary on this dataset)."""
-    primary = METRIC_LABELS[exp.primary_metric]
-    why = ("the dataset knows the true correspondence (synthetic world): the only metric the method cannot have "
-           "learned" if exp.primary_metric == "true" else
-           "the dataset has no known correspondence, so the correspondence-free surface distance is primary")
-    return (f"**Metrics.** Errors are mean lip-region distances in cm after a per-frame rigid alignment on the "
-            f"mouth region. The primary metric is **{primary}** ({why}): `mean_cm`, the 95% bootstrap interval "
-            f"and every ordering use it. `true_mean_cm`: against the truth resampled through the world's known "
-            f"correspondence; `surface_mean_cm`: distance of the lip vertices to the HQ surface after rigid ICP "
-            f"(no correspondence at all); `registration_mean_cm`: against the truth resampled through liplab's own "
-            f"§4.1 registration — the training targets are built through the same embedding, so this metric "
-            f"rewards learning the registration back; it is the paper's protocol and is shown only to compare "
-            f"with the paper column.")
-
-
-def _header(proto, ds, seconds=None, exp=None):
-    cmd = f"liplab evaluate {proto['protocol']} --dataset {_shown(ds.root)}"
-    lines = [f"# {proto['title']}", "", proto.get("description", "").strip(), "",
-             f"Regenerate: `{cmd}` (or `make reproduce`). Dataset: `{ds.root.name}` "
-             f"(profile {ds.provenance.get('profile', '?')}, seed {ds.provenance.get('seed', '?')})."]
-    if seconds is not None:
-        lines[-1] += f" Wall time {seconds:.0f} s."
-    if exp is not None:
-        lines += ["", metrics_note(exp)]
-    return "\n".join(lines) + "\n"
-
 
 @protocol("table1", "test_subjects", "test_takes", "regressor", "features", "methods")
 def run_table1(proto, ds, exp):
     from liplab.evaluation.experiments import train_subjects
 
     subjects = proto.get("test_subjects") or train_subjects(ds)
-    _check_subjects(ds, subjects, "test subjects")
+    check_subjects(ds, subjects, "test subjects")
     methods = proto.get("methods", ["base", "contour", "ps", "ms", "gr"])
     specs = standard_specs(ds, regressor=proto.get("regressor", "rbf"), feature_set=proto.get("features", "combined"))
     pairs = test_takes(ds, subjects, proto.get("test_takes"))
     err = collect_errors(exp, pairs, methods, specs)
     main = summary_table(err, methods)
     paper = proto.get("paper", {})
-    main["paper_cm"] = [(_fmt(*paper[m]) if m in paper else "") for m in main["method"]]
+    main["paper_cm"] = [(fmt(*paper[m]) if m in paper else "") for m in main["method"]]
     main["label"] = [METHOD_LABELS.get(m, m) for m in main["method"]]
     cat = summary_table(err, methods, by="category")
     subj = summary_table(err, methods, by="subject")
@@ -276,14 +55,14 @@ def run_table1(proto, ds, exp):
     worse = category_checks(err, methods)
     shown = main[["label", "frames", "mean_cm", "std_cm", "ci95_lo_cm", "ci95_hi_cm", "true_mean_cm", "surface_mean_cm",
                   "registration_mean_cm", "paper_cm"]]
-    md = ["## Tracking error (all test frames of " + ", ".join(subjects) + ")", "", _md_table(shown), "",
+    md = ["## Tracking error (all test frames of " + ", ".join(subjects) + ")", "", md_table(shown), "",
           proto.get("paper_note", ""), "", "## Orderings (paired bootstrap over the same frames, 95%, primary metric)",
-          "", _md_table(checks), "", "## Orderings on the surface distance (correspondence-free)", "",
-          _md_table(surf), "", "## Categories made worse or better than Base (paired bootstrap, primary metric)", "",
-          _md_table(worse), "", "## By category (mean cm, primary metric)", "",
-          _md_table(cat.pivot(index="category", columns="method", values="mean_cm").reset_index().round(3)), "",
+          "", md_table(checks), "", "## Orderings on the surface distance (correspondence-free)", "",
+          md_table(surf), "", "## Categories made worse or better than Base (paired bootstrap, primary metric)", "",
+          md_table(worse), "", "## By category (mean cm, primary metric)", "",
+          md_table(cat.pivot(index="category", columns="method", values="mean_cm").reset_index().round(3)), "",
           "## By subject (mean cm, primary metric)", "",
-          _md_table(subj.pivot(index="subject", columns="method", values="mean_cm").reset_index().round(3))]
+          md_table(subj.pivot(index="subject", columns="method", values="mean_cm").reset_index().round(3))]
     table = pd.concat([main.assign(section="all"), cat.assign(section="category"), subj.assign(section="subject")],
                       ignore_index=True)
     return "\n".join(md), table, err
@@ -312,20 +91,20 @@ def run_features(proto, ds, exp, *, cv: bool):
     if cv:
         rows = [_cv_rows(exp, specs[f]) for f in fsets]
         t = pd.DataFrame([r for r in rows if r])
-        t["paper"] = [_fmt(*paper[f]) if f in paper else "" for f in t["features"]]
+        t["paper"] = [fmt(*paper[f]) if f in paper else "" for f in t["features"]]
         md = ["## Cross-validation error of the correction layer (RMS over held-out clips, leave-clips-out)", "",
-              _md_table(t), "", proto.get("paper_note", "")]
+              md_table(t), "", proto.get("paper_note", "")]
         return "\n".join(md), t, None
     subjects = proto.get("test_subjects") or list(subs)
-    _check_subjects(ds, subjects, "test subjects")
+    check_subjects(ds, subjects, "test subjects")
     pairs = test_takes(ds, subjects, proto.get("test_takes"))
     err = take_errors(exp, [(s, tk, ["base"], {f: specs[f] for f in fsets}, {}) for s, tk in pairs], {})
     methods = ["base"] + fsets
     t = summary_table(err, methods)
-    t["paper_cm"] = [_fmt(*paper[m]) if m in paper else "" for m in t["method"]]
+    t["paper_cm"] = [fmt(*paper[m]) if m in paper else "" for m in t["method"]]
     checks = ordering_checks(err, [("combined", "<", "pca"), ("combined", "<", "distances")])
-    md = ["## Tracking error by feature set (MS, RBF)", "", _md_table(t), "", proto.get("paper_note", ""), "",
-          "## Orderings (paired bootstrap)", "", _md_table(checks)]
+    md = ["## Tracking error by feature set (MS, RBF)", "", md_table(t), "", proto.get("paper_note", ""), "",
+          "## Orderings (paired bootstrap)", "", md_table(checks)]
     return "\n".join(md), t, err
 
 
@@ -343,8 +122,8 @@ def run_affine_vs_rbf(proto, ds, exp):
     err = take_errors(exp, [(s, tk, ["base"], {r: specs[r] for r in ("affine", "rbf")}, {}) for s, tk in pairs], {})
     t = summary_table(err, ["base", "affine", "rbf"])
     checks = ordering_checks(err, [("rbf", "<", "affine"), ("affine", "<", "base")])
-    md = ["## Cross-validation error (RMS of the correction layer on held-out clips)", "", _md_table(cvt), "",
-          "## Tracking error on the test takes (MS)", "", _md_table(t), "", "## Orderings", "", _md_table(checks), "",
+    md = ["## Cross-validation error (RMS of the correction layer on held-out clips)", "", md_table(cvt), "",
+          "## Tracking error on the test takes (MS)", "", md_table(t), "", "## Orderings", "", md_table(checks), "",
           proto.get("paper_note", "")]
     table = pd.concat([cvt.assign(section="cv"), t.assign(section="tracking")], ignore_index=True)
     return "\n".join(md), table, err
@@ -367,7 +146,7 @@ def run_hyperparameters(proto, ds, exp):
         per = per.assign(prototypes_per_clip_frames=[f"every {int(k)}th" if k > 1 else "every" for k in
                                                      per["prototype_stride"]])
         md += ["## Prototype spacing (best λ, σ for each)", "",
-               _md_table(per[["prototype_stride", "prototypes_per_clip_frames", "sigma", "lam", "cv_rms"]].round(5)),
+               md_table(per[["prototype_stride", "prototypes_per_clip_frames", "sigma", "lam", "cv_rms"]].round(5)),
                ""]
         stride_note = f", prototypes every {int(best['prototype_stride'])} training frame(s)"
         grid = cv[cv["prototype_stride"] == best["prototype_stride"]]
@@ -375,7 +154,7 @@ def run_hyperparameters(proto, ds, exp):
         grid = cv
     piv = grid.pivot(index="lam", columns="sigma", values="cv_rms").round(5)
     md += [f"## λ/σ cross-validation grid (RBF, MS, {spec.feature_set} features{stride_note}): RMS layer error", "",
-           _md_table(piv.reset_index()), "",
+           md_table(piv.reset_index()), "",
            f"Best: σ = {best['sigma']:g}, λ = {best['lam']:g}{stride_note} (RMS {np.sqrt(best['val_error']):.5f}). "
            "σ is in units of the RMS per-feature distance between standardized feature vectors "
            "(φ = exp(-|p-f|² / (M σ²))); λ multiplies the squared weight norm of a sum over frames. "
@@ -410,8 +189,8 @@ def run_outdoor(proto, ds, exp):
     t = summary_table(err, ["base", "ps", "ms", "gr"], by="group")
     checks = ordering_checks(err, [("gr", "<", "base"), ("ms", "<", "base")])
     md = ["## Outdoor takes (phone camera, other lighting, more head motion) and unseen subjects", "",
-          _md_table(t.pivot(index="group", columns="method", values="mean_cm").reset_index().round(3)), "",
-          _md_table(t), "", "## Orderings (all frames of these takes)", "", _md_table(checks), "",
+          md_table(t.pivot(index="group", columns="method", values="mean_cm").reset_index().round(3)), "",
+          md_table(t), "", "## Orderings (all frames of these takes)", "", md_table(checks), "",
           proto.get("paper_note", "")]
     return "\n".join(md), t, err
 
@@ -424,13 +203,6 @@ def run_table2(proto, ds, exp):
 @protocol("table3", "feature_sets", "test_subjects", "test_takes")
 def run_table3(proto, ds, exp):
     return run_features(proto, ds, exp, cv=False)
-
-
-@protocol("ladder", "test_subjects", "test_takes", "oracle_targets")
-def run_ladder(proto, ds, exp):
-    from liplab.evaluation.ladder import run_ladder as ladder
-
-    return ladder(proto, ds, exp)
 
 
 def run(name_or_path: str, dataset, *, reports: Path = Path("reports"), exp: Experiment | None = None) -> Path:
@@ -447,13 +219,13 @@ def run(name_or_path: str, dataset, *, reports: Path = Path("reports"), exp: Exp
     try:
         body, table, err = PROTOCOLS[name].run(proto, ds, exp)
     except ProtocolSkipped as why:
-        atomic_write_text(reports / f"{name}.md", _header(proto, ds) + f"\n**Skipped on this dataset:** {why}\n")
+        atomic_write_text(reports / f"{name}.md", header(proto, ds) + f"\n**Skipped on this dataset:** {why}\n")
         log(f"protocol {name} skipped: {why}; wrote {reports / (name + '.md')}")
         raise
     atomic_write_text(reports / f"{name}.csv", table.to_csv(index=False))
     if err is not None:
         atomic_write_text(reports / f"{name}_frames.csv", err.to_csv(index=False))
-    md = _header(proto, ds, time.perf_counter() - t0, exp if err is not None else None) + "\n" + body + "\n\n" + \
+    md = header(proto, ds, time.perf_counter() - t0, exp if err is not None else None) + "\n" + body + "\n\n" + \
         f"Data: `{name}.csv`" + (f", per-frame errors `{name}_frames.csv`" if err is not None else "") + ".\n"
     atomic_write_text(reports / f"{name}.md", md)
     log(f"wrote {reports / (name + '.md')} and {reports / (name + '.csv')}")
@@ -512,7 +284,7 @@ def run_synth(proto, ds, exp):
           "the surface floor — the weights refitted by ICP against the HQ surface, so sliding costs nothing. "
           f"Training subjects only (the world's difficulty is checked on training data, never on test takes); "
           f"up to {int(proto.get('max_frames', 40))} frames per subject and category (seeded subsample).", "",
-          _md_table(per_cat), "",
+          md_table(per_cat), "",
           f"Hard categories (rolling, pucker, sticky), frame-weighted: floor "
           f"{np.average(hard['floor_cm'], weights=hard['frames']):.3f} cm true correspondence, "
           f"{np.average(hard['surface_floor_cm'], weights=hard['frames']):.3f} cm surface "
@@ -520,7 +292,7 @@ def run_synth(proto, ds, exp):
           f"easy (neutral, speech): {np.average(easy['floor_cm'], weights=easy['frames']):.3f} cm true, "
           f"{np.average(easy['surface_floor_cm'], weights=easy['frames']):.3f} cm surface.", "",
           "## Per subject (cm)", "",
-          _md_table(floor.pivot(index="category", columns="subject", values="floor_cm").round(3).reset_index()), "",
+          md_table(floor.pivot(index="category", columns="subject", values="floor_cm").round(3).reset_index()), "",
           "Contact sheet: `contact_sheet.png`."]
     return "\n".join(md), floor, None
 
@@ -544,13 +316,13 @@ def run_front_end(proto, ds, exp):
     if (models / "detectors.json").exists():
         rows = contours_eval(ds.root, models, tol_px=tol, max_frames=proto.get("contour_frames"), executor=ex)
         parts += ["## Lip contours (§3.2.2)", "",
-                  rows_markdown(rows, tol_px=tol, command=f"liplab contours evaluate {_shown(ds.root)} --models {_shown(models)}")]
+                  rows_markdown(rows, tol_px=tol, command=f"liplab contours evaluate {shown(ds.root)} --models {shown(models)}")]
         tables.append(pd.DataFrame(rows).assign(section="contours"))
     else:
         parts += ["## Lip contours (§3.2.2)", "", f"No trained detectors at {models}: run `liplab contours train`."]
     md_t, df_t = tracking_report(ds.root)
     parts += [md_t.replace("## Coarse monocular tracker", "## Coarse monocular tracker (§3.2)", 1)
-              .replace(f"`{ds.root}`", f"`{_shown(ds.root)}`")]
+              .replace(f"`{ds.root}`", f"`{shown(ds.root)}`")]
     tables.append(df_t.assign(section="tracking"))
     return "\n".join(parts), pd.concat(tables, ignore_index=True), None
 
@@ -559,55 +331,3 @@ def run_front_end(proto, ds, exp):
 
 
 
-# --------------------------------------------------------------------- per-take tasks (executor)
-def take_errors_task(root: str, models_dir: str, subject: str, take: str, methods: list, specs: dict, extra: dict,
-                     columns: dict, surface: bool, write: bool) -> pd.DataFrame:
-    """Worker task: per-frame errors of one take (a small DataFrame), exactly as in-process.
-
-    Meshes: :func:`method_meshes` of ``methods`` (writing corrected meshes into the take when
-    ``write``), then ``extra`` (label -> ModelSpec, not written); ``columns`` are added as constants.
-    Models come from the cache in ``models_dir`` (the coordinator trains them first).
-    """
-    from liplab.dataset import Dataset
-
-    exp = Experiment(Dataset.open(root), models_dir=Path(models_dir))
-    meshes = method_meshes(exp, subject, take, methods, specs, write=write)
-    for label, spec in extra.items():
-        meshes[label] = exp.corrected(spec, subject, take)
-    e = frame_errors(exp, subject, take, meshes, surface=surface)
-    for k, v in columns.items():
-        e[k] = v
-    return e
-
-
-def _models_used(jobs, specs: dict) -> dict:
-    """The ModelSpecs :func:`method_meshes` and the extra meshes of ``jobs`` will use (by name)."""
-    used = {}
-    for s, _t, methods, extra, _c in jobs:
-        for spec in [model_for(m, s, specs) for m in methods] + list(extra.values()):
-            if spec is not None:
-                used[spec.name] = spec
-    return used
-
-
-def take_errors(exp, jobs, specs: dict, *, surface: bool = True, write: bool = False) -> pd.DataFrame:
-    """Per-frame error table of ``jobs`` [(subject, take, methods, extra, columns)]: one
-    :func:`take_errors_task` per take on the experiment's executor (in-process by default; the
-    same table on a cluster).
-
-    Every model the tasks need is trained (or loaded) here first, so the tasks only load them from
-    the model cache and no two workers train the same model.
-    """
-    from liplab.parallel import Executor, Task
-
-    ex = getattr(exp, "executor", None) or Executor()
-    with ex:
-        for spec in _models_used(jobs, specs).values():
-            exp.get_model(spec)
-        tasks = []
-        for s, t, methods, extra, columns in jobs:
-            n = exp.ds.subject(s).take(t).num_frames
-            tasks.append(Task(take_errors_task, (str(exp.ds.root), str(Path(exp.models_dir).resolve()), s, t,
-                                                 list(methods), dict(specs), dict(extra), dict(columns), surface,
-                                                 write), f"{s}/{t} frames 0-{max(n - 1, 0)}"))
-        return pd.concat(ex.run(tasks, desc="evaluate"), ignore_index=True)
