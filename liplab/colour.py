@@ -6,9 +6,8 @@ float32 and the inpainting tables are decoded in float64, and both must keep the
 compared bitwise). 8-bit code values go through 256-entry tables built by the same formula, so the table
 lookups give exactly the formula's values.
 
-The renderer's own copies (``liplab.synth.render.srgb8_to_linear`` / ``linear_to_srgb8``) return the same
-arrays as :func:`srgb8_to_linear` / :func:`linear_to_srgb8` here (tests/test_colour.py compares them bit for
-bit), so it can switch to this module without changing a pixel.
+The renderer (:mod:`liplab.render.shading`) encodes its frames with :func:`linear_to_srgb8` here; tests/test_colour.py
+keeps a frozen copy of the renderer's former lookup table and checks the bits did not change.
 """
 
 from __future__ import annotations

@@ -31,17 +31,35 @@ def test_tables_equal_the_formula_per_code():
     assert np.array_equal(srgb8_to_linear(img, precision=np.float64), srgb8_table(np.float64)[img])
 
 
-def test_same_outputs_as_the_renderers_copies():
-    """The renderer can switch to this module without changing a pixel of a dataset."""
-    from liplab.synth import render
+def _renderers_former_encode(img):
+    """The renderer's own sRGB encoder before it moved to liplab.colour (frozen here: datasets keep their bits)."""
+    size = 16384
+    x = np.arange(size) / (size - 1)
+    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    lut = np.clip(np.round(s * 255), 0, 255).astype(np.uint8)
+    tmp = np.multiply(np.asarray(img, np.float32), np.float32(size - 1))
+    tmp += np.float32(0.5)
+    np.clip(tmp, 0, size - 1, out=tmp)
+    return np.take(lut, tmp.astype(np.uint16))
 
+
+def _renderers_former_decode(img):
+    s = np.asarray(img, np.float32) / 255.0
+    return np.where(s <= 0.04045, s / 12.92, ((s + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def test_same_outputs_as_the_renderers_former_copies():
+    """The renderer switched to this module without changing a pixel of a dataset."""
+    from liplab.render import shading
+
+    assert shading.linear_to_srgb8 is linear_to_srgb8
     rng = np.random.default_rng(1)
     img = rng.integers(0, 256, (32, 48, 3)).astype(np.uint8)
-    assert np.array_equal(srgb8_to_linear(img), render.srgb8_to_linear(img))
-    assert np.array_equal(srgb8_to_linear(CODES), render.srgb8_to_linear(CODES))
+    assert np.array_equal(srgb8_to_linear(img), _renderers_former_decode(img))
+    assert np.array_equal(srgb8_to_linear(CODES), _renderers_former_decode(CODES))
     lin = np.concatenate([rng.uniform(-0.2, 1.2, 20000), np.linspace(0, 1, 5001)]).astype(np.float32)
-    assert np.array_equal(linear_to_srgb8(lin), render.linear_to_srgb8(lin))
-    assert np.array_equal(linear_to_srgb8(lin.astype(np.float64)), render.linear_to_srgb8(lin.astype(np.float64)))
+    assert np.array_equal(linear_to_srgb8(lin), _renderers_former_encode(lin))
+    assert np.array_equal(linear_to_srgb8(lin.astype(np.float64)), _renderers_former_encode(lin.astype(np.float64)))
 
 
 def test_encode_matches_the_former_float32_copy_and_inverts_the_decode():

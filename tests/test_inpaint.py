@@ -57,7 +57,7 @@ def test_splat_push_pull_round_trip():
     inner = (slice(2, -2), slice(2, -2))
     assert np.abs(tex[inner] - truth[inner]).max() < 0.02
     # the atlas's own mapping and sample_texture agree: texel centres read back their value
-    from liplab.synth.texture import sample_texture
+    from liplab.render.texture import sample_texture
 
     back = sample_texture(tex, atlas.to_unit(np.stack([uc, vc], -1).reshape(-1, 2))).reshape(tex.shape)
     assert np.abs(back - tex).max() < 1e-5

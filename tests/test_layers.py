@@ -175,3 +175,15 @@ def test_only_the_cli_imports_the_cli(graph):
     bad = sorted((m, t) for m, targets in graph.items() if not _under(m, "liplab.cli")
                  for t in targets if _under(t, "liplab.cli") and (m, t) not in ENTRY_POINTS)
     assert not bad, "modules outside liplab.cli importing it:\n" + "\n".join(f"{m} -> {t}" for m, t in bad)
+
+
+# The method runs on real captures: its stages must not need the simulator. (liplab.contours is left out on
+# purpose: contours/synthetic.py renders extra detector training images with the world's textures.)
+METHOD = ("liplab.render", "liplab.inpaint", "liplab.tracking", "liplab.correction", "liplab.features",
+          "liplab.regress", "liplab.geometry", "liplab.dataset")
+
+
+def test_the_method_does_not_import_the_simulator(graph):
+    bad = sorted((m, t) for m, targets in graph.items() if any(_under(m, p) for p in METHOD)
+                 for t in targets if _under(t, "liplab.synth"))
+    assert not bad, "method modules importing the simulator:\n" + "\n".join(f"{m} -> {t}" for m, t in bad)

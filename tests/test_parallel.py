@@ -287,7 +287,7 @@ def test_stale_temporaries_and_render_threads(tmp_path, monkeypatch):
     (tmp_path / "S1" / "test_01.usdc").write_bytes(b"good")
     assert remove_stale_temporaries(tmp_path) == 1
     assert [p.name for p in (tmp_path / "S1").iterdir()] == ["test_01.usdc"]
-    from liplab.synth import render
+    from liplab.render import raster as render
 
     monkeypatch.setenv("LIPLAB_NUM_THREADS", "1")
     assert render._nthreads() == 1

@@ -16,10 +16,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_import_closure_follows_function_local_imports():
-    # inpainting renders the reference texture through the synthetic world's renderer: a renderer
-    # change must rerun it (the hand-written code keys of the old main job missed this)
+    # inpainting renders the reference texture through the renderer the synthetic world uses too
+    # (liplab.render): a renderer change must rerun it (the hand-written code keys of the old main job missed this)
     inpaint = import_closure("liplab.inpaint.run")
-    assert "liplab.synth.render" in inpaint and "liplab.dataset" in inpaint
+    assert "liplab.render.raster" in inpaint and "liplab.dataset" in inpaint
     track = import_closure("liplab.tracking.run")
     assert "liplab.tracking.fit" in track and not any(m.startswith("liplab.inpaint") for m in track)
     assert "liplab.inpaint.run" not in import_closure("liplab.correction.correspond")

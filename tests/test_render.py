@@ -7,11 +7,12 @@ import pytest
 
 from liplab.camera import PinholeCamera
 from liplab.errors import InputError
-from liplab.synth.labels import LABELS
-from liplab.synth.lighting import Lighting, lighting_preset
-from liplab.synth.render import (DEFAULT_LABEL_ALBEDO, RenderMesh, build_scene, contours_from_labels,
-                                 demo_mouth_mesh, light_terms, linear_to_srgb8, rasterize, render, shade,
-                                 srgb8_to_linear, vertex_ambient_occlusion, vertex_normals)
+from liplab.render.labels import LABELS
+from liplab.render.lighting import Lighting, lighting_preset
+from liplab.bench.scenes import demo_mouth_mesh
+from liplab.colour import linear_to_srgb8, srgb8_to_linear
+from liplab.geometry.mesh import vertex_normals
+from liplab.render import DEFAULT_LABEL_ALBEDO, RenderMesh, build_scene, contours_from_labels, light_terms, rasterize, render, shade, vertex_ambient_occlusion
 
 
 def _square(half=10.0, z=0.0, n=1):
@@ -110,8 +111,10 @@ def test_rasterize_sphere_depth_normals_silhouette():
     assert abs(fr.count - np.pi * R_px ** 2) / (np.pi * R_px ** 2) < 0.01
 
 
-def test_vertex_normals_of_sphere_are_radial():
+def test_render_mesh_normals_are_radial_and_match_the_geometry_home():
     V, F = _uv_sphere(3.0, 30, 60)
+    n = RenderMesh(V=V, F=F).vertex_normals_t.T  # the renderer's structure-of-arrays fast path
+    np.testing.assert_allclose(n, vertex_normals(V, F), atol=2e-6)  # geometry.mesh: the one home
     n = vertex_normals(V, F)
     inner = np.abs(V[:, 1]) < 2.9  # away from the poles
     cos = np.sum(n[inner] * V[inner] / 3.0, axis=1)

@@ -8,10 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from liplab.errors import InputError
-from liplab.synth.lighting import (PRESETS, Lighting, fibonacci_sphere, lighting_preset, sh_from_radiance,
-                                   sh_irradiance, sh_irradiance_planar)
-from liplab.synth.texture import (TATTOO_STYLES, apply_tattoo, lowfreq_noise, sample_texture, skin_lip_albedo,
-                                  tattoo_pattern, uv_grid)
+from liplab.render.lighting import PRESETS, Lighting, fibonacci_sphere, lighting_preset, sh_from_radiance, sh_irradiance, sh_irradiance_planar
+from liplab.render.texture import lowfreq_noise, sample_texture, uv_grid
+from liplab.synth.texture import TATTOO_STYLES, apply_tattoo, skin_lip_albedo, tattoo_pattern
 
 
 def test_presets_are_valid_and_perturbed_deterministically():

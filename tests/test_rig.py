@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from liplab.errors import InputError
+from liplab.render.sensor import sensor_noise
 from liplab.synth.rig import (SENSORS, STEREO_PAIRS, STUDIO_CAMERAS, contact_sheet, handheld_track, phone_camera,
-                              sensor_noise, studio_rig)
+                              studio_rig)
 
 TARGET = np.array([0.5, -1.0, 2.0])
 

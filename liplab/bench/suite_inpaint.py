@@ -34,8 +34,8 @@ def scene(resolution: str = "default", size=(640, 480), expressions=EXPRESSIONS)
     ``lip_vertices`` and the ``camera`` of the generic identity."""
     from liplab.synth import face as fm
     from liplab.synth.generate import FACE_TARGET, MOUTH_TARGET, lip_weight_texture
-    from liplab.synth.lighting import lighting_preset
-    from liplab.synth.render import DEFAULT_LABEL_ALBEDO, RenderMesh, render
+    from liplab.render.lighting import lighting_preset
+    from liplab.render import DEFAULT_LABEL_ALBEDO, RenderMesh, render
     from liplab.synth.rig import SENSORS, studio_rig
     from liplab.synth.texture import apply_tattoo, skin_lip_albedo, tattoo_pattern
 

@@ -1,6 +1,6 @@
 """`liplab bench render`: the synthetic world's renderer (issue 4, item 6).
 
-Scene: :func:`liplab.synth.render.demo_mouth_mesh` (a 16 × 16 cm face patch with protruding lips and
+Scene: :func:`liplab.bench.scenes.demo_mouth_mesh` (a 16 × 16 cm face patch with protruding lips and
 a mouth pit, ~60k triangles), seen at 640 × 480 so that ~70k pixels are covered (a monocular
 tracking view of a face), studio lighting, soft shadows, ambient occlusion, blur and sensor noise.
 
@@ -26,8 +26,8 @@ HELP = "rasterize + shade a 640x480 frame of a ~60k-triangle mesh vs a brute-for
 
 def _setup(quick: bool):
     from liplab.camera import PinholeCamera
-    from liplab.synth.lighting import lighting_preset
-    from liplab.synth.render import demo_mouth_mesh
+    from liplab.render.lighting import lighting_preset
+    from liplab.bench.scenes import demo_mouth_mesh
     from liplab.synth.texture import apply_tattoo, skin_lip_albedo, tattoo_pattern
 
     demo = demo_mouth_mesh(80 if quick else 174)
@@ -42,8 +42,8 @@ def reference_render(mesh, albedo_tex, cam, lighting, rng) -> np.ndarray:
     """Straightforward full-frame ray-cast renderer (the baseline the suite compares against)."""
     import open3d as o3d
 
-    from liplab.synth.lighting import sh_irradiance
-    from liplab.synth.texture import sample_texture
+    from liplab.render.lighting import sh_irradiance
+    from liplab.render.texture import sample_texture
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(mesh.V.astype(np.float32)), o3d.core.Tensor(mesh.F.astype(np.uint32)))
@@ -95,8 +95,8 @@ def reference_render(mesh, albedo_tex, cam, lighting, rng) -> np.ndarray:
 
 
 def run(quick: bool) -> Section:
-    from liplab.synth.render import (_albedo, build_scene, compose, contours_from_labels, light_terms, rasterize,
-                                     render, vertex_ambient_occlusion)
+    from liplab.render import build_scene, compose, contours_from_labels, light_terms, rasterize, render, vertex_ambient_occlusion
+    from liplab.render.shading import _albedo
     from liplab.synth.rig import SENSORS, studio_rig
 
     mesh, alb, tat, cam, L = _setup(quick)
@@ -115,7 +115,7 @@ def run(quick: bool) -> Section:
     # stage breakdown (build is forced by a one-ray query)
     import open3d as o3d
 
-    import liplab.synth.render as R
+    import liplab.render.raster as R
 
     one = o3d.core.Tensor(np.array([[0, 0, 100, 0, 0, -1]], np.float32))
 

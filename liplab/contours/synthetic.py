@@ -3,7 +3,7 @@
 The dataset generator (``liplab synth``) renders whole takes; the detector's unit tests and
 ``liplab bench contours`` only need a handful of frames with true contours, so this module
 renders them directly from the face model (:mod:`liplab.synth.face`), the renderer
-(:mod:`liplab.synth.render`) and the lighting presets, ray casting only a box around the mouth.
+(:mod:`liplab.render`) and the lighting presets, ray casting only a box around the mouth.
 The truth (contour polylines from the label map, landmarks 48-67 from the face parametrization)
 is what the dataset stores too.
 """
@@ -43,7 +43,7 @@ class MouthFrame:
 def _lip_weight_texture(size: int = 256) -> np.ndarray:
     """(size, size) lip weight in the face model's (u, t) texture space: 1 on the vermilion/mucosa, 0 on skin."""
     from liplab.synth import face as fm
-    from liplab.synth.texture import uv_grid
+    from liplab.render.texture import uv_grid
 
     t = uv_grid(size, size)[..., 1]
     border = fm.S_BORDER * fm.T_MOUTH
@@ -62,10 +62,10 @@ def render_mouth_frames(n: int, *, seed: int = 0, lighting: str = "studio", size
     from liplab.camera import PinholeCamera
     from liplab.contours.detector import mouth_roi
     from liplab.synth import face as fm
-    from liplab.synth.labels import LABELS
+    from liplab.render.labels import LABELS
     from liplab.synth.landmarks import inner_lip_landmarks
-    from liplab.synth.lighting import lighting_preset
-    from liplab.synth.render import DEFAULT_LABEL_ALBEDO, RenderMesh, contours_from_labels, render
+    from liplab.render.lighting import lighting_preset
+    from liplab.render import DEFAULT_LABEL_ALBEDO, RenderMesh, contours_from_labels, render
     from liplab.synth.rig import SENSORS
     from liplab.synth.texture import skin_lip_albedo
 

@@ -108,7 +108,7 @@ def side_views(exp, subject: str, take: str, frames_idx: list[int], meshes: dict
     from liplab.camera import PinholeCamera
     from liplab.correction import truth_world
     from liplab.evaluation.metrics import align
-    from liplab.synth.render import RenderMesh, rasterize
+    from liplab.render import RenderMesh, rasterize
 
     plt = _plt()
     tk = exp.ds.subject(subject).take(take)

@@ -189,7 +189,7 @@ def _rasterize_lips(points: np.ndarray, mesh: LipMesh, camera, margin: int = 2):
     Returns (fragments, lip flag per hit (M,), roi (x0, y0, x1, y1), lip depth median cm); the
     fragments and flags are None when the lip region projects outside the image.
     """
-    from liplab.synth.render import RenderMesh, rasterize
+    from liplab.render import RenderMesh, rasterize
 
     points = np.asarray(points, np.float64)
     if points.shape != (mesh.n_vertices, 3):
@@ -308,7 +308,7 @@ class FrameData:
 def prepare_frame(image: np.ndarray, points: np.ndarray, mesh: LipMesh, camera, texture: LipTexture,
                   params: InpaintParams | None = None) -> FrameData:
     """Ray cast the frame's mesh, sample the reference texture at the lip pixels (step 1)."""
-    from liplab.synth.texture import sample_texture
+    from liplab.render.texture import sample_texture
 
     params = params or InpaintParams()
     img = _check_image(image, camera, "frame")
@@ -369,7 +369,7 @@ def detect_ink(fd: FrameData, params: InpaintParams | None = None, texture: LipT
     if ink_map is not None:
         if texture is None:
             raise InputError("detect_ink: an ink map needs the texture whose atlas it lives on")
-        from liplab.synth.texture import sample_texture
+        from liplab.render.texture import sample_texture
 
         prior = sample_texture(ink_map, texture.atlas.to_unit(fd.uv))
         soft = np.maximum(soft, ((prior > params.prior_level) & (zd > params.prior_k)).astype(np.float32))

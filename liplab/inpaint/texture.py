@@ -5,7 +5,7 @@ on a lip triangle becomes a sample ``(uv, colour, weight)``, splatted bilinearly
 atlas that covers only the UV box of the lip region, and the texels the camera did not see (the
 inside of the lips, grazing parts) are filled by push-pull in texture space.
 
-UV convention (as :mod:`liplab.synth.texture` and USD ``primvars:st``): ``u`` to the right, ``v``
+UV convention (as :mod:`liplab.render.texture` and USD ``primvars:st``): ``u`` to the right, ``v``
 up; the atlas maps the box ``[u0, u1] × [v0, v1]`` onto its ``height × width`` texels, texel
 ``(row, col)`` centred at ``u = u0 + (col + 0.5) / width · (u1 − u0)``,
 ``v = v1 − (row + 0.5) / height · (v1 − v0)``.

@@ -207,8 +207,8 @@ class Topology:
         return (self.s >= S_INNER - 0.1) & (self.s <= S_BORDER + margin)
 
     def face_labels(self) -> np.ndarray:
-        """(T,) uint8 render labels (see :data:`liplab.synth.render.LABELS`) from face-centre parameters."""
-        from liplab.synth.labels import LABELS
+        """(T,) uint8 render labels (see :data:`liplab.render.labels.LABELS`) from face-centre parameters."""
+        from liplab.render.labels import LABELS
 
         uc, sc = self._face_centre_params()
         upper = np.sin(2 * np.pi * uc) > 0

@@ -82,7 +82,7 @@ def _rng(recipe: Recipe, *stream: int) -> np.random.Generator:
 def lip_weight_texture(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """(Ht, Wt) lip weight (1 on vermilion and visible mucosa, soft vermilion border) and the
     vermilion-only mask for tattoos, in the face's (u, t) texture space (u right, t = v up)."""
-    from liplab.synth.texture import uv_grid
+    from liplab.render.texture import uv_grid
 
     uv = uv_grid(*shape)
     s = uv[..., 1] / fm.T_MOUTH
@@ -106,8 +106,8 @@ def subject_textures(recipe: Recipe, si: int, ident: fm.Identity, tattoo_style: 
 
 def scene_mesh(world: World, P_face: np.ndarray, props: list, pose: np.ndarray):
     """RenderMesh of one frame: the HQ face plus props, posed into the world."""
-    from liplab.synth.labels import LABELS
-    from liplab.synth.render import RenderMesh
+    from liplab.render.labels import LABELS
+    from liplab.render import RenderMesh
 
     Vs, Fs, Ls, UVs, Ss = [P_face], [world.hq.faces], [world.hq_labels], [world.hq.corner_uv], [world.hq_specular]
     off = P_face.shape[0]
@@ -149,7 +149,7 @@ def _write_png(path: Path, img: np.ndarray) -> Path:
 
 
 def _write_label_png(path: Path, labels: np.ndarray) -> Path:
-    """Single-channel uint8 label map (values of :data:`liplab.synth.labels.LABELS`), atomic."""
+    """Single-channel uint8 label map (values of :data:`liplab.render.labels.LABELS`), atomic."""
     import cv2
 
     from liplab.io_utils import atomic_path
@@ -165,8 +165,8 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
                   si: int) -> dict:
     """Build one take: performance, geometry, renders, landmarks; write frames and the take layer."""
     from liplab.synth.landmarks import LandmarkDetector
-    from liplab.synth.lighting import lighting_preset
-    from liplab.synth.render import DEFAULT_LABEL_ALBEDO, contours_from_labels, render
+    from liplab.render.lighting import lighting_preset
+    from liplab.render import DEFAULT_LABEL_ALBEDO, contours_from_labels, render
     from liplab.synth.rig import SENSORS
 
     rec = world.recipe

@@ -156,7 +156,7 @@ def parse_recipe(raw: dict, profile: str, *, text: str = "", path: Path | None =
         if "lighting" in c and (not isinstance(c["lighting"], list) or not all(isinstance(v, str) for v in c["lighting"])):
             raise InputError(f"{where} [{cond}]: lighting = {c['lighting']!r} must be a list of preset names")
         conditions[cond] = c
-    from liplab.synth.lighting import PRESETS
+    from liplab.render.lighting import PRESETS
 
     subjects = {}
     for name, d in _table(raw["subjects"], f"{where}: [subjects]").items():
