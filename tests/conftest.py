@@ -5,6 +5,13 @@ from __future__ import annotations
 import os
 
 import pytest
+from hypothesis import HealthCheck, settings
+
+# CI may run on a busy machine: property tests get no per-example deadline and no too-slow health check
+# (both measure wall time), and draw their examples from a fixed seed, so a run is the same on any machine.
+settings.register_profile("liplab", deadline=None, derandomize=True,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("liplab")
 
 os.environ.setdefault("LIPLAB_PROGRESS", "0")
 

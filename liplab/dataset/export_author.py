@@ -42,6 +42,22 @@ def export_prim_name(which: str) -> str:
     return which.replace("/", "_")
 
 
+def define_export_root(stage, take):
+    """The /Take root prim of an export (an assembly) carrying where it came from: dataset, subject,
+    take, export format and version. Returns the prim."""
+    from pxr import Kind, Sdf, Usd, UsdGeom
+
+    root = UsdGeom.Xform.Define(stage, ROOT).GetPrim()
+    Usd.ModelAPI(root).SetKind(Kind.Tokens.assembly)
+    if take.subject is not None:
+        root.CreateAttribute("liplab:dataset", Sdf.ValueTypeNames.String).Set(take.subject.dataset.root.name)
+        root.CreateAttribute("liplab:subject", Sdf.ValueTypeNames.String).Set(take.subject.name)
+    root.CreateAttribute("liplab:take", Sdf.ValueTypeNames.String).Set(take.name)
+    root.CreateAttribute("liplab:format", Sdf.ValueTypeNames.String).Set(EXPORT_FORMAT)
+    root.CreateAttribute("liplab:version", Sdf.ValueTypeNames.Int).Set(EXPORT_VERSION)
+    return root
+
+
 def build_stage(take, series, errors, vmax, metric, cam_objs, normals, clips, sidecars, stem, plate_cam,
                  plate_files, result, workers):
     """The export's root layer; the clip layers and plate frames go to the staged sidecar folders
@@ -53,16 +69,9 @@ def build_stage(take, series, errors, vmax, metric, cam_objs, normals, clips, si
     F, start = result.frames, result.start
     layer = Sdf.Layer.CreateAnonymous(f"{stem}.usdc")
     stage = open_stage(layer)
-    root = UsdGeom.Xform.Define(stage, ROOT).GetPrim()
-    Usd.ModelAPI(root).SetKind(Kind.Tokens.assembly)
+    root = define_export_root(stage, take)
     geom = UsdGeom.Xform.Define(stage, GEOMETRY).GetPrim()
     Usd.ModelAPI(geom).SetKind(Kind.Tokens.component)
-    if take.subject is not None:
-        root.CreateAttribute("liplab:dataset", Sdf.ValueTypeNames.String).Set(take.subject.dataset.root.name)
-        root.CreateAttribute("liplab:subject", Sdf.ValueTypeNames.String).Set(take.subject.name)
-    root.CreateAttribute("liplab:take", Sdf.ValueTypeNames.String).Set(take.name)
-    root.CreateAttribute("liplab:format", Sdf.ValueTypeNames.String).Set(EXPORT_FORMAT)
-    root.CreateAttribute("liplab:version", Sdf.ValueTypeNames.Int).Set(EXPORT_VERSION)
     author_stage_metadata(stage, "Take", fps=take.fps, start=start, end=start + F - 1)
     custom = {"liplab:exporter": "liplab export", "liplab:take": take_label(take)}
     if vmax is not None:

@@ -89,7 +89,7 @@ from pathlib import Path
 import numpy as np
 
 from liplab.dataset._layer import author_stage_metadata, open_stage, write_layer
-from liplab.dataset.export_author import CAMERAS, EXPORT_FORMAT, EXPORT_VERSION, ROOT, export_prim_name
+from liplab.dataset.export_author import CAMERAS, define_export_root, export_prim_name
 from liplab.dataset.export_select import read_series, select_meshes, take_label
 from liplab.dataset.export_write import (check_not_dataset, check_out, check_sidecars, os_error, stage_sidecars,
                                          write_export)
@@ -657,14 +657,7 @@ def _build_stage(take, which, fm, rig: _Rig, result: RigResult, cam_objs, stem, 
     times = [Usd.TimeCode(start + i) for i in range(F)]
     layer = Sdf.Layer.CreateAnonymous(f"{stem}.usdc")
     stage = open_stage(layer)
-    root = UsdGeom.Xform.Define(stage, ROOT).GetPrim()
-    Usd.ModelAPI(root).SetKind(Kind.Tokens.assembly)
-    if take.subject is not None:
-        root.CreateAttribute("liplab:dataset", Sdf.ValueTypeNames.String).Set(take.subject.dataset.root.name)
-        root.CreateAttribute("liplab:subject", Sdf.ValueTypeNames.String).Set(take.subject.name)
-    root.CreateAttribute("liplab:take", Sdf.ValueTypeNames.String).Set(take.name)
-    root.CreateAttribute("liplab:format", Sdf.ValueTypeNames.String).Set(EXPORT_FORMAT)
-    root.CreateAttribute("liplab:version", Sdf.ValueTypeNames.Int).Set(EXPORT_VERSION)
+    root = define_export_root(stage, take)
     root.CreateAttribute("liplab:exportAs", Sdf.ValueTypeNames.String).Set(EXPORT_AS)
     author_stage_metadata(stage, "Take", fps=take.fps, start=start, end=start + F - 1)
     rmax, rmean = result.residual_max_cm, result.residual_mean_cm
