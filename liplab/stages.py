@@ -285,14 +285,14 @@ def run_train(dataset, selection: Selection | None = None, *, executor=None, ove
 
 
 def run_correct(dataset, selection: Selection | None = None, *, executor=None, overwrite: bool = False,
-                model_path, name: str | None = None) -> StageReport:
+                model_path, name: str | None = None, smooth="auto", ood_fallback="auto") -> StageReport:
     """§5.2: correct the selected takes with a trained model (``Tracker/Corrected/<name>``)."""
     from liplab.correction import correct
 
     sel = selection or Selection()
     with _Timer() as t:
         res = correct(dataset, model_path=model_path, subjects=sel.subjects_csv, takes=sel.takes_csv, name=name,
-                      overwrite=overwrite, executor=executor)
+                      overwrite=overwrite, executor=executor, smooth=smooth, ood_fallback=ood_fallback)
     rows = [TakeRow(r["subject"], r["take"], "written", r["frames"],
                     detail=f"{r['corrected']} corrected, mean OOD {r['ood_mean']:.3f}") for r in res]
     return StageReport("correct", rows, t.seconds, info={"results": res})

@@ -47,4 +47,11 @@ def run(args) -> int:
     params = ", ".join(f"{k} = {v:g}" for k, v in info["params"].items())
     log(f"trained {args.regressor} on {info['frames']} frames of {info['takes']} takes, {info['features']} features "
         f"({params}); wrote {args.out}")
+    tc = info.get("temporal") or {}
+    if "skipped" in tc:
+        log(f"temporal cross-validation skipped: {tc['skipped']} (correct --smooth/--ood-fallback auto: none)")
+    elif tc:
+        fb = tc["ood_fallback"]
+        log(f"temporal cross-validation on the training clips: smooth {tc['smooth']}, OOD fallback "
+            f"{'none' if fb is None else format(fb, '.3g')} (the defaults of `liplab correct` with this model)")
     return 0

@@ -132,3 +132,28 @@ def summarize(errors: dict[str, np.ndarray], categories: list[str] | np.ndarray 
             rows.append({"category": g, "method": method, "frames": int(v.size), "mean_cm": float(v.mean()),
                          "std_cm": float(v.std()), "ci_lo_cm": lo, "ci_hi_cm": hi})
     return pd.DataFrame(rows)
+
+
+def rigid_free(X: np.ndarray, template: np.ndarray, stable: np.ndarray) -> np.ndarray:
+    """X (F, V, 3) with each frame's rigid motion removed: Kabsch-aligned on the ``stable`` (skull)
+    vertices onto one fixed ``template`` (V, 3), so what moves afterwards is the face, not the head."""
+    X = np.asarray(X, np.float64)
+    T = np.broadcast_to(np.asarray(template, np.float64)[stable], X[:, stable].shape)
+    R, t = kabsch(X[:, stable], T)
+    return np.einsum("fij,fvj->fvi", R, X) + t[:, None]
+
+
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve of ``scores`` for the positive ``labels`` (Mann–Whitney U with average
+    ranks for ties); NaN when one class is empty."""
+    from scipy.stats import rankdata
+
+    s = np.asarray(scores, np.float64)
+    y = np.asarray(labels, bool)
+    ok = np.isfinite(s)
+    s, y = s[ok], y[ok]
+    n1, n0 = int(y.sum()), int((~y).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    r = rankdata(s)
+    return float((r[y].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
