@@ -202,6 +202,14 @@ def make_figures(dataset: Path, reports: Path) -> None:
     cv = exp.cv_table(spec)
     if cv is not None:
         figures.cv_surface(cv, reports / "hyperparameters.png")
+    if (reports / "temporal.csv").exists():
+        figures.smoothing_tradeoff(pd.read_csv(reports / "temporal.csv"), reports / "smoothing.png")
+    if (reports / "ood_frames.csv").exists():
+        ood = pd.read_csv(reports / "ood.csv")
+        fb = ood[(ood["section"] == "fallback") & (ood["cv_chosen"].astype(str).str.contains("yes"))]
+        T = pd.to_numeric(fb["threshold"], errors="coerce").dropna()
+        figures.ood_scatter(pd.read_csv(reports / "ood_frames.csv"), reports / "ood.png",
+                            float(T.iloc[0]) if len(T) else None)
 
 
 REPORT_FILES = {
@@ -211,6 +219,10 @@ REPORT_FILES = {
     "affine_vs_rbf.md": "Affine vs RBF: cross-validation and tracking error",
     "hyperparameters.md": "λ/σ cross-validation grid (figure hyperparameters.png)",
     "outdoor.md": "Outdoor takes and unseen subjects, with ground truth",
+    "temporal.md": "Temporal stability: jitter of Base, Ours and the truth; smoothing (`correct --smooth`) chosen on "
+                   "training clips, its effect on error and jitter (figure smoothing.png)",
+    "ood.md": "The OOD score, measured: Spearman ρ with the gain, AUROC for 'worse than Base', per group and "
+              "category; `correct --ood-fallback` at the CV threshold (figure ood.png)",
     "ladder.md": "Diagnosis ladder: oracle targets, oracle features, a constant floor, Ours; the registration error",
     "front_end.md": "Front end: inpainting PSNR/SSIM, contour F-measures, tracker error",
     "synth.md": "The synthetic world: generation time per stage, the tracker's representational floor",
@@ -219,6 +231,8 @@ REPORT_FILES = {
     "error_heatmap.png": "Per-vertex error heat maps, Base vs Ours (Fig. 15 style)",
     "error_curve.png": "Per-frame error of a test take",
     "side_views.png": "Side views of rolling and protrusion frames (Fig. 11/13 style)",
+    "smoothing.png": "Error against jitter of every smoothing candidate per group",
+    "ood.png": "OOD score against the correction's gain per frame",
 }
 
 

@@ -63,3 +63,56 @@ def ensure_quick(subjects: str = "S1,S4,S5"):
 def quick_dataset():
     """A generated quick dataset (S1, S4, S5); read-only: copy it before writing."""
     return ensure_quick()
+
+
+def oracle_maps(root) -> None:
+    """Write EXR contour maps for every take: true polylines drawn with a 1.2 px Gaussian profile."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from liplab.dataset import Dataset
+    from liplab.dataset.exr import write_exr
+
+    ds = Dataset.open(root)
+    for s in ds.subjects():
+        sub = ds.subject(s)
+        for t in sub.takes():
+            tk = sub.take(t)
+            doc = json.loads((sub.dir / "labels" / f"{t}.json").read_text())
+            W, H = doc["image_size"]
+            paths = []
+            out_dir = tk.default_asset_dir("mono", "contours")
+            out_dir.mkdir(parents=True, exist_ok=True)
+            for f in range(tk.num_frames):
+                ch = {}
+                for kind in ("inner", "outer"):
+                    img = np.zeros((H * 4, W * 4), np.uint8)
+                    for line in doc["frames"][str(f)][kind]:
+                        pts = np.round((np.asarray(line) - 0.5) * 4 + 1.5).astype(np.int32)
+                        cv2.polylines(img, [pts], False, 255, 1)
+                    m = cv2.resize(img.astype(np.float32) / 255, (W, H), interpolation=cv2.INTER_AREA)
+                    m = cv2.GaussianBlur(m, (0, 0), 1.2)
+                    ch[kind] = (m / max(m.max(), 1e-6)).astype(np.float32)
+                p = out_dir / f"{f:05d}.exr"
+                write_exr(p, ch, {"camera": "mono", "frame": f, "detector": "oracle"})
+                paths.append(p)
+            tk.write_assets("mono", "contours", paths)
+            tk.save()
+
+
+@pytest.fixture(scope="session")
+def tracked(quick_dataset, tmp_path_factory):
+    """Quick dataset copy (S1, S4 train; S5 never trained): tracked, registered, with *oracle* contour
+    maps rasterized from the true contour polylines (the correction tested apart from the detector)."""
+    import shutil
+
+    from liplab.cli import main
+
+    root = tmp_path_factory.mktemp("pipeline") / "ds"
+    shutil.copytree(quick_dataset, root)
+    assert main(["track", str(root)]) == 0
+    assert main(["correspond", str(root)]) == 0
+    oracle_maps(root)
+    return root

@@ -173,3 +173,53 @@ def contact_sheet(ds, path: Path) -> Path:
     out = sheet(images, titles, path, cols=4)
     log(f"wrote {out}")
     return Path(out)
+
+
+def smoothing_tradeoff(table: pd.DataFrame, path: Path) -> Path:
+    """Error (primary metric) against jitter of every smoothing candidate, one panel per group
+    (``temporal.csv``, section ``smoothing``); the cross-validated choice ringed."""
+    plt = _plt()
+    t = table[table["section"] == "smoothing"].copy()
+    for c in ("error_cm", "jitter_cm_per_frame2"):
+        t[c] = pd.to_numeric(t[c], errors="coerce")
+    groups = list(dict.fromkeys(t["group"]))
+    fig, axes = plt.subplots(1, len(groups), figsize=(4.8 * len(groups), 3.8), squeeze=False)
+    for ax, g in zip(axes[0], groups):
+        sub = t[t["group"] == g]
+        for _, r in sub.iterrows():
+            on = "mesh" if "@mesh" in r["smoother"] else ("features" if "@features" in r["smoother"] else "layer")
+            mk = {"layer": "o", "features": "s", "mesh": "^"}[on] if r["smoother"] != "none" else "*"
+            ax.scatter(r["jitter_cm_per_frame2"], r["error_cm"], marker=mk, s=120 if mk == "*" else 40,
+                       color="k" if mk == "*" else None)
+            if str(r.get("cv_chosen", "")).strip("*") == "yes":
+                ax.scatter(r["jitter_cm_per_frame2"], r["error_cm"], s=260, facecolors="none", edgecolors="r")
+            ax.annotate(r["smoother"], (r["jitter_cm_per_frame2"], r["error_cm"]), fontsize=6,
+                        xytext=(3, 3), textcoords="offset points")
+        ax.set_title(g, fontsize=9)
+        ax.set_xlabel("jitter (cm/frame²)")
+        ax.set_ylabel("error (cm, primary metric)")
+    fig.suptitle("Smoothing: error vs jitter (★ raw Ours, ○ layer, □ features, △ mesh; red ring: CV choice)",
+                 fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def ood_scatter(frames: pd.DataFrame, path: Path, threshold: float | None = None) -> Path:
+    """Per frame: the OOD score against the gain (Base − Ours error), coloured by group
+    (``ood_frames.csv``); the cross-validated fallback threshold as a vertical line."""
+    plt = _plt()
+    e = frames[frames["tracked"].astype(bool)]
+    piv = e.pivot_table(index=["group", "subject", "take", "frame"], columns="method", values="error_cm")
+    ood = e[e["method"] == "ours"].set_index(["group", "subject", "take", "frame"])["ood"]
+    piv = piv.assign(ood=ood.reindex(piv.index), gain=piv["base"] - piv["ours"]).reset_index()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for g, sub in piv.groupby("group", sort=False):
+        ax.scatter(sub["ood"], sub["gain"], s=10, label=g, alpha=0.7)
+    ax.axhline(0, color="k", lw=0.8)
+    if threshold is not None and np.isfinite(threshold):
+        ax.axvline(threshold, color="r", ls="--", lw=0.8, label=f"fallback T = {threshold:.3g} (CV)")
+    ax.set_xlabel("OOD score (MS model)")
+    ax.set_ylabel("gain = Base − Ours error (cm)")
+    ax.legend(fontsize=7)
+    ax.set_title("Does the OOD score predict where the correction hurts?", fontsize=9)
+    return _save(fig, path)
