@@ -210,6 +210,8 @@ def make_figures(dataset: Path, reports: Path) -> None:
         T = pd.to_numeric(fb["threshold"], errors="coerce").dropna()
         figures.ood_scatter(pd.read_csv(reports / "ood_frames.csv"), reports / "ood.png",
                             float(T.iloc[0]) if len(T) else None)
+    if (reports / "rotation.csv").exists():
+        figures.rotation_curves(pd.read_csv(reports / "rotation.csv"), reports / "rotation.png")
 
 
 REPORT_FILES = {
@@ -224,6 +226,8 @@ REPORT_FILES = {
     "ood.md": "The OOD score, measured: Spearman ρ with the gain, AUROC for 'worse than Base', per group and "
               "category; `correct --ood-fallback` at the CV threshold (figure ood.png)",
     "ladder.md": "Diagnosis ladder: oracle targets, oracle features, a constant floor, Ours; the registration error",
+    "contour_variants.md": "Contour baseline variants (pose free, generic regularized, inner-lip landmarks) beside Base",
+    "rotation.md": "Head rotation: Ours with and without rotation compensation vs yaw/pitch angle (figure rotation.png)",
     "front_end.md": "Front end: inpainting PSNR/SSIM, contour F-measures, tracker error",
     "synth.md": "The synthetic world: generation time per stage, the tracker's representational floor",
     "performance.md": "Benchmarks (`liplab bench`), each against a reference implementation",
@@ -233,6 +237,7 @@ REPORT_FILES = {
     "side_views.png": "Side views of rolling and protrusion frames (Fig. 11/13 style)",
     "smoothing.png": "Error against jitter of every smoothing candidate per group",
     "ood.png": "OOD score against the correction's gain per frame",
+    "rotation.png": "Error vs head yaw and pitch, Base | Ours | Ours with rotation compensation",
 }
 
 

@@ -17,14 +17,21 @@ The coarse tracker extended with 30 person-specific lip blendshapes and contour 
   most perpendicular to the viewing ray, per angular sector) and pulled to ``B^I``: flip-flop
   iterations alternate picking and solving.
 
-The pose stays the base tracker's (the baseline improves the lips, not the head pose). It uses
-monocular inputs only, plus the HQ *training* shapes for the personal blendshapes.
+By default (the Table 1 "Contour" row, :data:`TABLE1_VARIANT`) the pose stays the base tracker's,
+the generic weights stay the base tracker's and the inner-lip landmarks (60–67) are left to the
+occluding-contour term. Closer to the paper's §6 description, each can be changed
+(:data:`VARIANTS`, reported by the ``contour_variants`` protocol): ``pose="free"`` solves a rigid
+update of the head pose (small rotation + translation, linearized, damped toward the base
+tracker's pose) with the weights; ``fix_generic=False`` frees the 75 generic weights, regularized
+toward the base tracker's (``stay``); ``inner_landmarks`` > 0 adds the inner-lip landmarks with that
+weight. It uses monocular inputs only, plus the HQ *training* shapes for the personal blendshapes.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import lsq_linear
+from scipy.spatial.transform import Rotation
 
 from liplab.correction import SubjectContext, canonical_tracker, canonical_truth, face_mask, read_contour_maps
 from liplab.errors import InputError
@@ -34,6 +41,30 @@ from liplab.geometry.poses import apply_pose, invert_pose
 from liplab.log import progress
 
 N_LIP_SHAPES = 30
+
+#: weight of the generic weights' prior toward the base tracker's when they are free: the class default
+#: (4) lets the L2 landmark terms pull the 75 weights far off (the base tracker fits them with a robust
+#: loss); 100 was chosen on a *training* take (S1's last one, personal shapes from the other three,
+#: quick profile: 0.75 cm with 4, 0.29 cm with 100, 0.23 cm with the weights fixed), never on a test take
+GENERIC_STAY = 100.0
+
+#: the baseline's variants (options of :class:`ContourBaseline`); ``frozen`` is the Table 1 row
+VARIANTS = {
+    "frozen": {},
+    "generic_regularized": {"fix_generic": False, "stay": GENERIC_STAY},
+    "pose_free": {"pose": "free"},
+    "inner_landmarks": {"inner_landmarks": 1.0},
+    "paper": {"pose": "free", "fix_generic": False, "stay": GENERIC_STAY, "inner_landmarks": 1.0},
+}
+VARIANT_LABELS = {
+    "frozen": "pose frozen, generic weights fixed, no inner-lip landmarks (Table 1 row)",
+    "generic_regularized": "generic weights free, regularized toward the base tracker's",
+    "pose_free": "head pose free (damped toward the base tracker's)",
+    "inner_landmarks": "inner-lip landmarks 60-67 used",
+    "paper": "§6-like: pose free + generic regularized + inner-lip landmarks",
+}
+#: the variant the ``contour_baseline`` stage writes (``Corrected/contour_baseline``, Table 1's "Contour")
+TABLE1_VARIANT = "frozen"
 
 
 def farthest_point_selection(X: np.ndarray, k: int, origin: np.ndarray | None = None) -> np.ndarray:
@@ -105,7 +136,8 @@ class ContourBaseline:
     def __init__(self, ctx: SubjectContext, lip_shapes: np.ndarray, *, iterations: int = 3,
                  contour_weight: float = 1.0, inner_weight: float | None = None, prior: float = 30.0,
                  stay: float = 4.0, temporal: float = 4.0, fix_generic: bool = True,
-                 n_contour: int = 36, sectors: int = 24):
+                 n_contour: int = 36, sectors: int = 24, pose: str = "frozen", pose_prior: float = 1.0,
+                 inner_landmarks: float = 0.0):
         m = ctx.model
         self.ctx, self.m = ctx, m
         self.B = np.concatenate([m.blendshapes, lip_shapes], axis=0)          # (K, V, 3)
@@ -117,6 +149,12 @@ class ContourBaseline:
             iterations, contour_weight, prior, stay, temporal
         self.iw = contour_weight if inner_weight is None else inner_weight
         self.fix_generic = fix_generic
+        if pose not in ("frozen", "free"):
+            raise InputError(f"contour baseline: pose = {pose!r} must be frozen or free")
+        # pose free: the update's rotation is in degrees and its translation in mm, so that
+        # ``pose_prior`` = 1 weighs 1 degree or 1 mm away from the base pose like 1% of the
+        # inter-ocular distance of landmark residual
+        self.pose_free, self.pose_prior, self.inner_lm = pose == "free", pose_prior, float(inner_landmarks)
         angles = np.linspace(0, 360, n_contour, endpoint=False) + 360 / n_contour / 2
         self.samples = contour_samples(m.neutral, m.faces, m.contour_field, m.contour_level, m.mouth_vertices,
                                        angles_deg=angles)
@@ -132,8 +170,9 @@ class ContourBaseline:
         self.sector = np.minimum((ang / 360 * sectors).astype(int), sectors - 1)
         self.n_sectors = sectors
 
-    def fit_take(self, take) -> np.ndarray:
-        """(F, V, 3) world meshes of the baseline on a tracked take with contour maps."""
+    def fit_take(self, take, frames=None) -> np.ndarray:
+        """(F, V, 3) world meshes of the baseline on a tracked take with contour maps (``frames``: fit
+        only these, in order; the others keep the base tracker's mesh)."""
         cam = take.read_camera("mono")
         C, poses, tracked = canonical_tracker(take)
         w_base = take.read_frame_data("Tracker/Coarse", "weights").astype(np.float64)
@@ -141,12 +180,28 @@ class ContourBaseline:
         inner, outer = read_contour_maps(take)
         out = apply_pose(poses, C)
         prev = None
-        for f in progress(range(len(C)), desc=f"contour baseline {take.name}", total=len(C)):
+        todo = range(len(C)) if frames is None else [int(f) for f in frames]
+        last = None
+        for f in progress(todo, desc=f"contour baseline {take.name}", total=len(todo)):
+            if last is not None and f != last + 1:
+                prev = None              # the temporal prior links consecutive frames only
+            last = f
             if not tracked[f] or not np.isfinite(lms[f]).all():
                 prev = None
                 continue
             out[f], prev = self._fit_frame(cam, poses[f], w_base[f], lms[f], inner[f:f + 1], outer[f:f + 1], prev)
         return out
+
+    def _pose_columns(self, J, P, t):
+        """(n, 2, 6) pixel derivatives w.r.t. the pose update (rotation in degrees about the world origin
+        applied after the pose, translation in mm), for world points P (n, 3) of a pose with translation t."""
+        d = P - t
+        skew = np.zeros((len(P), 3, 3))                     # d(omega x d)/d omega = -[d]x
+        skew[:, 0, 1], skew[:, 0, 2] = d[:, 2], -d[:, 1]
+        skew[:, 1, 0], skew[:, 1, 2] = -d[:, 2], d[:, 0]
+        skew[:, 2, 0], skew[:, 2, 1] = d[:, 1], -d[:, 0]
+        M = np.concatenate([skew * (np.pi / 180.0), np.broadcast_to(np.eye(3) * 0.1, (len(P), 3, 3))], axis=2)
+        return J @ M
 
     def _fit_frame(self, cam, pose, w0, lm, inner, outer, prev=None):
         m, ctx = self.m, self.ctx
@@ -154,24 +209,29 @@ class ContourBaseline:
         x_prev = x.copy()
         unit = 0.01 * np.linalg.norm(lm[36:42].mean(0) - lm[42:48].mean(0))   # 1% of the inter-ocular distance
         A3 = pose[:3, :3]
+        t3 = pose[:3, 3]
         Bw = self.B @ A3.T                                                # blendshapes in world directions
         C0w = ctx.C0 @ A3.T + pose[:3, 3]
         tri = m.faces[m.landmark_tri]
+        free = self.pose_free
         for _ in range(self.iterations):
             Vw = C0w + np.tensordot(x, Bw, 1)
-            rows_A, rows_b = [], []
+            rows_A, rows_b, rows_P = [], [], []      # rows_P: the pose-update columns of each block (pose free)
             # landmarks
             Lw = np.einsum("lkc,lk->lc", Vw[tri], m.landmark_bary)
             JL = _projection_jacobian(cam, Lw)                              # (68, 2, 3)
             BL = np.einsum("klpc,lp->klc", Bw[:, tri], m.landmark_bary)    # (K, 68, 3)
-            # the inner-lip landmarks (60-67) are left to the occluding-contour term; the jaw line is noisy
+            # the inner-lip landmarks (60-67) are left to the occluding-contour term unless the variant uses
+            # them; the jaw line is noisy
             wl = np.ones(68)
-            wl[60:68] = 0.0
+            wl[60:68] = self.inner_lm
             wl[:17] = 0.5
             AL = (np.einsum("lij,klj->lik", JL, BL) * wl[:, None, None]).reshape(-1, self.K) / unit
             rL = ((lm - cam.project(Lw)) * wl[:, None]).reshape(-1) / unit
             rows_A.append(AL)
             rows_b.append(rL + AL @ x)
+            if free:
+                rows_P.append((self._pose_columns(JL, Lw, t3) * wl[:, None, None]).reshape(-1, 6) / unit)
             # outer contour: iso-line points pulled to the B^O ridge along the contour normal
             on, o2 = self.samples.points(Vw)
             p, q = cam.project(on), cam.project(o2)
@@ -188,6 +248,8 @@ class ContourBaseline:
                 ro = (tgt - p[found[0]]).reshape(-1) / unit
                 rows_A.append(np.sqrt(self.cw) * Ao)
                 rows_b.append(np.sqrt(self.cw) * (ro + Ao @ x))
+                if free:
+                    rows_P.append(np.sqrt(self.cw) * self._pose_columns(Jo, on[found[0]], t3).reshape(-1, 6) / unit)
             # inner contour: occluding contour, re-picked from the current shape (flip-flop)
             N = vertex_normals(Vw, self.m.faces)
             cand = self.inner_cand
@@ -213,6 +275,9 @@ class ContourBaseline:
                 ri = (a_i[0][found_i[0], None] * -din[found_i[0]]).reshape(-1) / unit
                 rows_A.append(np.sqrt(self.iw) * Ai)
                 rows_b.append(np.sqrt(self.iw) * (ri + Ai @ x))
+                if free:
+                    rows_P.append(np.sqrt(self.iw) * self._pose_columns(Ji, Vw[sel], t3).reshape(-1, 6) / unit)
+            n_data = len(rows_A)
             # priors: small personal weights, generic weights near the base tracker's, temporal smoothness
             n0 = len(w0)
             pr = np.zeros((self.K - n0, self.K))
@@ -227,6 +292,27 @@ class ContourBaseline:
             rows_b.append(np.sqrt(self.temporal) * x_prev)
             A = np.concatenate(rows_A)
             b = np.concatenate(rows_b)
+            if free:
+                # the pose update (6 unbounded unknowns, damped toward the base tracker's pose)
+                P = np.concatenate(rows_P + [np.zeros((len(r), 6)) for r in rows_b[n_data:]])
+                back = np.concatenate([np.degrees(Rotation.from_matrix(pose[:3, :3] @ A3.T).as_rotvec()),
+                                       10.0 * (pose[:3, 3] - t3)])
+                A = np.concatenate([np.concatenate([A, P], axis=1),
+                                    np.concatenate([np.zeros((6, self.K)), np.eye(6) * np.sqrt(self.pose_prior)], 1)])
+                b = np.concatenate([b, np.sqrt(self.pose_prior) * back])
+                lo = np.concatenate([np.zeros(self.K), np.full(6, -np.inf)])
+                hi = np.concatenate([np.ones(self.K), np.full(6, np.inf)])
+                if self.fix_generic:
+                    b = b - A[:, :n0] @ w0
+                    A, lo, hi = A[:, n0:], lo[n0:], hi[n0:]
+                Q, R = np.linalg.qr(A)
+                z = lsq_linear(R, Q.T @ b, bounds=(lo, hi), method="bvls").x
+                x = np.concatenate([w0, z[:-6]]) if self.fix_generic else z[:-6]
+                dR = Rotation.from_rotvec(np.radians(z[-6:-3])).as_matrix()
+                A3, t3 = dR @ A3, t3 + 0.1 * z[-3:]
+                Bw = self.B @ A3.T
+                C0w = ctx.C0 @ A3.T + t3
+                continue
             if self.fix_generic:
                 # the generic weights stay the base tracker's: only the personal lip shapes move
                 b = b - A[:, :n0] @ w0
@@ -239,6 +325,24 @@ class ContourBaseline:
             Q, R = np.linalg.qr(A)
             x = lsq_linear(R, Q.T @ b, bounds=(0.0, 1.0), method="bvls").x
         return C0w + np.tensordot(x, Bw, 1), x
+
+
+def fit_variant(sub, take_name: str, train_takes: list[str], model, variant: str, *, ctx=None, lip_shapes=None,
+                frames=None) -> np.ndarray:
+    """(F, V, 3) world meshes of one variant (:data:`VARIANTS`) of the baseline on one take, in memory.
+
+    ``train_takes``: the subject's takes the personal blendshapes come from (never the fitted take);
+    ``frames``: fit only these frames (the others keep the base tracker's mesh)."""
+    from liplab.correction import load_subject_context
+
+    if variant not in VARIANTS:
+        raise InputError(f"unknown contour-baseline variant {variant!r}; use {', '.join(VARIANTS)}")
+    if take_name in train_takes:
+        raise InputError(f"{sub.name}/{take_name}: the personal blendshapes may not come from the fitted take")
+    ctx = ctx or load_subject_context(sub, model)
+    if lip_shapes is None:
+        lip_shapes = personal_blendshapes(ctx, [sub.take(t) for t in train_takes])
+    return ContourBaseline(ctx, lip_shapes, **VARIANTS[variant]).fit_take(sub.take(take_name), frames=frames)
 
 
 def run_baseline(dataset, *, subjects: str | None = None, takes: str = "test_*", overwrite: bool = False) -> list[dict]:
@@ -261,7 +365,7 @@ def run_baseline(dataset, *, subjects: str | None = None, takes: str = "test_*",
                 fitters[sub.name] = None
                 continue
             ctx = load_subject_context(sub, model)
-            fitters[sub.name] = ContourBaseline(ctx, personal_blendshapes(ctx, train))
+            fitters[sub.name] = ContourBaseline(ctx, personal_blendshapes(ctx, train), **VARIANTS[TABLE1_VARIANT])
         fitter = fitters[sub.name]
         if fitter is None:
             continue

@@ -223,3 +223,26 @@ def ood_scatter(frames: pd.DataFrame, path: Path, threshold: float | None = None
     ax.legend(fontsize=7)
     ax.set_title("Does the OOD score predict where the correction hurts?", fontsize=9)
     return _save(fig, path)
+
+
+def rotation_curves(table: pd.DataFrame, path: Path) -> Path:
+    """Error vs head angle (the ``rotation`` protocol's ``angle`` section): one panel per axis, a line per
+    method (mean of the primary metric with its 95% bootstrap interval)."""
+    plt = _plt()
+    t = table[table["section"] == "angle"]
+    axes = [a for a in ("yaw", "pitch") if a in set(t["axis"])] + sorted(set(t["axis"]) - {"yaw", "pitch"})
+    labels = {"base": "Base (tracker)", "ms": "Ours (MS)", "ms_rc": "Ours (MS) + rotation compensation"}
+    fig, axs = plt.subplots(1, len(axes), figsize=(5.2 * len(axes), 3.8), sharey=True, squeeze=False)
+    for ax, name in zip(axs[0], axes):
+        g = t[t["axis"] == name]
+        for m in [m for m in labels if m in set(g["method"])]:
+            r = g[g["method"] == m].sort_values("angle")
+            ax.errorbar(r["angle"], r["mean_cm"], yerr=[r["mean_cm"] - r["ci95_lo_cm"], r["ci95_hi_cm"] - r["mean_cm"]],
+                        marker="o", capsize=3, label=labels[m])
+        ax.set_xlabel(f"head {name} (degrees)")
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+    axs[0][0].set_ylabel("lip error (cm, true correspondence)")
+    axs[0][-1].legend(fontsize=8)
+    fig.suptitle("Error vs head rotation (outdoor-like re-filmed test frames)")
+    return _save(fig, path)
