@@ -11,9 +11,9 @@ world's true expression controls and head motion, ``truth/<take>.npz``) is filme
 (a handheld phone camera, outdoor lighting, phone sensor noise, the outdoor landmark detector), once per
 angle: the head turned by a known yaw or pitch about the head centre. Every angle of a subject uses
 the same camera, lighting and noise realizations, so the angles differ by the rotation only. The
-takes go to a derived dataset owned by the protocol (``<models>/rotation/<key>/``, rebuilt when the
-world's code, the dataset or the protocol's parameters change); the dataset's own takes are never
-touched. The test-time stages then run on them as on any test video: contour detection with the
+takes go to a derived dataset owned by the protocol (``<models>/rotation/<key>/``,
+:mod:`liplab.evaluation.rotation_set`; rebuilt when its code, the world's code, the dataset or the
+set's parameters change); the dataset's own takes are never touched. The test-time stages then run on them as on any test video: contour detection with the
 dataset's trained detectors (the outdoor lighting's), the coarse tracker with the subject's tracker
 identity, and the correction.
 
@@ -24,10 +24,6 @@ these frames.
 
 from __future__ import annotations
 
-import hashlib
-import json
-import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -35,147 +31,11 @@ import pandas as pd
 
 from liplab.errors import InputError
 from liplab.evaluation.registry import ProtocolSkipped, protocol
+from liplab.evaluation.rotation_set import DEFAULT_ANGLES, _source, build_set, sweep, take_name
 from liplab.evaluation.tables import check_subjects, md_table, ordering_checks, summary_table
-from liplab.log import log
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 METHODS = {"base": "Base (tracker)", "ms": "Ours (MS), no rotation compensation",
            "ms_rc": "Ours (MS), rotation compensation"}
-DEFAULT_ANGLES = [-40, -20, 0, 20, 40]
-#: the code the derived test set depends on (rebuilt when any of it changes)
-SET_CODE = ("liplab.evaluation.rotation", "liplab.synth.rotated", "liplab.contours.run", "liplab.tracking.run")
-
-
-def take_name(axis: str, angle: float) -> str:
-    a = int(round(angle))
-    return "rot_front" if a == 0 else f"rot_{axis}_{'p' if a > 0 else 'm'}{abs(a):02d}"
-
-
-def sweep(axes, angles) -> list[tuple[str, str, int]]:
-    """(take name, axis, angle) of the test set: the frontal take once, then each axis and non-zero angle."""
-    out = [(take_name("yaw", 0), "none", 0)] if 0 in angles else []
-    for ax in axes:
-        out += [(take_name(ax, a), ax, int(a)) for a in angles if a != 0]
-    return out
-
-
-def _source(ds, subject: str, take: str, n_frames: int):
-    """Frames (evenly spaced), controls, head poses and categories of a take's truth."""
-    p = Path(ds.root) / subject / "truth" / f"{take}.npz"
-    if not p.is_file():
-        raise ProtocolSkipped(f"no truth for {subject}/{take} ({p}): the rotation study re-films a synthetic take")
-    with np.load(p, allow_pickle=False) as z:
-        C, poses, cats = z["controls"].astype(np.float64), z["head_pose"].astype(np.float64), list(z["categories"])
-    n = len(C)
-    idx = np.unique(np.round(np.linspace(0, n - 1, min(int(n_frames), n))).astype(int))
-    return idx, C[idx], poses[idx], [str(cats[i]) for i in idx]
-
-
-def set_key(ds, proto, subjects, sources, detectors: Path) -> str:
-    from liplab.codekeys import code_key
-    from liplab.evaluation.experiments import dataset_key
-
-    params = {k: proto.get(k) for k in ("frames", "angles", "axes", "lighting")}
-    src = {s: [t, [int(i) for i in v[0]]] for s, (t, v) in sources.items()}     # take and frame indices
-    return hashlib.sha256(json.dumps([dataset_key(ds), params, subjects, src, code_key(*SET_CODE),
-                                      (Path(detectors) / "detectors.json").read_text()],
-                                     sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def film_task(root: str, src_root: str, recipe_file: str, profile: str, subject: str, name: str, axis: str,
-              angle: int, src_take: str, n_frames: int, light: str, stream: list, detectors: str) -> dict | None:
-    """Worker task: film one rotated take into the derived dataset ``root``, detect its contours and track
-    it (the tracker's default settings, the subject's tracker identity). Returns None, or what failed."""
-    from liplab.contours.run import detect_take
-    from liplab.dataset import Dataset
-    from liplab.face_model import FaceModel
-    from liplab.synth.recipe import parse_recipe
-    from liplab.synth.rotated import film_take, head_rotation, outdoor_camera
-    from liplab.tracking.fit import Identity, TrackerSettings
-    from liplab.tracking.landmarks import get_source
-    from liplab.tracking.run import track_take, write_track
-
-    src = Dataset.open(src_root)
-    rec = parse_recipe(tomllib.loads(Path(recipe_file).read_text()), profile)
-    _, C, poses, cats = _source(src, subject, src_take, n_frames)
-    cam = outdoor_camera(rec, tuple(stream))         # one camera, light and noise stream per subject
-    dds = Dataset.open(root)
-    log(f"rotation: filming {subject}/{name} ({axis} {angle:+d}°, {len(C)} frames of {src_take}, {light})")
-    tk = dds.subject(subject).create_take(name, fps=rec.fps, overwrite=True)
-    rot = poses if angle == 0 else poses @ head_rotation(axis, angle)
-    film_take(recipe_file, profile, subject, tk, C, rot, cats, cam, light, tuple(stream))
-    detect_take(root, detectors, subject, name, "mono", None, True)
-    tk = dds.subject(subject).take(name)
-    model = FaceModel.for_dataset(root)
-    arr = src.subject(subject).read_arrays("tracker")
-    ident = Identity(alpha=np.asarray(arr["alpha"], float), scale=float(arr["scale"]))
-    source, st = get_source("synthetic"), TrackerSettings()     # the tracker's defaults, as on any test video
-    try:
-        tr, lm = track_take(tk, model, ident, source, "mono", st)
-    except InputError as why:       # the tracker lost the face in every frame: reported, not hidden
-        log(f"rotation: {subject}/{name}: not tracked ({why})")
-        return {"subject": subject, "take": name, "axis": axis, "angle": angle, "why": str(why)[:200]}
-    write_track(tk, model, ident, tr, lm, source_name=source.name, settings=st, overwrite=True)
-    return None
-
-
-def build_set(ds, exp, subjects: list[str], sources: dict, proto, *, detectors=None) -> Path:
-    """The derived dataset of rotated takes (built once per key; reused when complete): one
-    :func:`film_task` per take on the experiment's executor. ``sources``: subject -> (take,
-    :func:`_source` of it); ``detectors``: the trained contour detectors (default: the dataset's)."""
-    from liplab.dataset import Dataset
-    from liplab.dataset.manifest import Manifest, SubjectEntry, TakeEntry
-    from liplab.parallel import Executor, Task
-    from liplab.synth.recipe import parse_recipe
-
-    detectors = Path(detectors or Path(ds.root) / "detectors").resolve()
-    key = set_key(ds, proto, subjects, sources, detectors)
-    root = (Path(exp.models_dir) / "rotation" / key).resolve()
-    if (root / "complete.json").is_file():
-        return root
-    if root.parent.is_dir():         # earlier sets (other code, data or parameters) are stale: only one is kept
-        for old in root.parent.iterdir():
-            if old.name.split(".")[0] != key:
-                shutil.rmtree(old) if old.is_dir() else old.unlink()
-    if root.exists():
-        shutil.rmtree(root)
-    root.parent.mkdir(parents=True, exist_ok=True)
-    profile = ds.provenance.get("profile", "default")
-    recipe_file = root.parent / f"{key}.recipe.toml"
-    recipe_file.write_text(ds.recipe_text)
-    rec = parse_recipe(tomllib.loads(ds.recipe_text), profile)
-    lights = list(proto.get("lighting", rec.conditions["outdoor"].get("lighting", ["outdoor_sun"])))
-    angles = [int(a) for a in proto.get("angles", DEFAULT_ANGLES)]
-    axes = list(proto.get("axes", ["yaw", "pitch"]))
-    plan = sweep(axes, angles)
-    dds = Dataset.create(root, recipe_text=ds.recipe_text, provenance={**ds.provenance, "derived": "rotation"})
-    (root / "tracker").mkdir()
-    shutil.copy2(Path(ds.root) / "tracker" / "model.npz", root / "tracker" / "model.npz")
-    if (Path(ds.root) / "truth" / "correspondence.npz").is_file():
-        (root / "truth").mkdir()
-        shutil.copy2(Path(ds.root) / "truth" / "correspondence.npz", root / "truth" / "correspondence.npz")
-    tasks, takes = [], {}
-    for si, s in enumerate(subjects):
-        src_take, (idx, _, _, _) = sources[s]
-        dds.add_subject(s)
-        stream = [list(rec.subjects).index(s), 18, 4]
-        light = lights[si % len(lights)]
-        for name, axis, angle in plan:
-            takes[(s, name)] = TakeEntry("test", light)
-            tasks.append(Task(film_task, (str(root), str(Path(ds.root).resolve()), str(recipe_file), profile, s, name,
-                                          axis, int(angle), src_take, len(idx), light, stream, str(detectors)),
-                              f"{s}/{name} 0-{len(idx) - 1}"))
-    ex = getattr(exp, "executor", None) or Executor()
-    with ex:
-        failed = [r for r in ex.run(tasks, desc="rotation set") if r]
-    dds.set_manifest(Manifest({s: SubjectEntry(False) for s in subjects}, takes))
-    (root / "complete.json").write_text(json.dumps({"key": key, "subjects": subjects, "takes": [p[0] for p in plan],
-                                                    "angles": angles, "axes": axes, "untracked_takes": failed}))
-    return root
 
 
 def errors_task(root: str, src_root: str, models_dir: str, subject: str, name: str, specs: dict, axes: list,
@@ -287,6 +147,20 @@ def run_rotation(proto, ds, exp):
             wide[f"{m}_vs_base_pct"] = (100 * (wide["base"] - wide[m]) / wide["base"]).round(1)
     if "ms" in wide and "ms_rc" in wide:
         wide["rc_gain_cm"] = (wide["ms"] - wide["ms_rc"]).round(4)      # > 0: rotation compensation helps
+    # what the turn itself costs: each angle against the frontal take on the same frames (tracked at both)
+    ok = err[err["tracked"]]
+    piv = ok.pivot_table(index=["subject", "frame", "method"], columns=["axis", "angle"], values="error_cm")
+    deltas = []
+    for ax, ang in zip(wide["axis"], wide["angle"]):
+        row = {"axis": ax, "angle": ang}
+        if (ax, ang) in piv.columns and (ax, 0) in piv.columns:
+            d = (piv[(ax, ang)] - piv[(ax, 0)]).dropna()
+            for m in methods:
+                dm = d[d.index.get_level_values("method") == m]
+                row[f"{m}_vs_0deg_cm"] = round(float(dm.mean()), 4) if len(dm) else np.nan
+            row["paired_frames"] = int((d.index.get_level_values("method") == "base").sum())
+        deltas.append(row)
+    paired = pd.DataFrame(deltas)
     overall = summary_table(err_u, methods)
     overall.insert(1, "label", [METHODS[m] for m in overall["method"]])
     wide_angle = err_u[err_u["angle"].abs() >= 30]
@@ -301,6 +175,8 @@ def run_rotation(proto, ds, exp):
           "`frames`: re-filmed frames at that angle (all subjects); `tracked`: those the coarse tracker (default "
           "settings) tracked — errors are over tracked frames; an angle with none tracked has no error. "
           "`rc_gain_cm`: Ours without minus Ours with rotation compensation (positive: the compensation helps).", "",
+          "## What the turn costs (each angle minus 0°, same frames: tracked at both)", "",
+          md_table(paired), "",
           "Figure: `rotation.png` (error vs angle, per axis; drawn by the figures stage of `make reproduce`).", "",
           "## All rotated frames (each frame once)", "",
           md_table(overall[["method", "label", "frames", "mean_cm", "ci95_lo_cm", "ci95_hi_cm", "true_mean_cm",
@@ -315,6 +191,7 @@ def run_rotation(proto, ds, exp):
     by_all = by[["axis", "angle", "method", "frames", "mean_cm", "std_cm", "ci95_lo_cm", "ci95_hi_cm", "true_mean_cm",
                  "surface_mean_cm", "registration_mean_cm"]]
     md += ["## Per angle, every metric", "", md_table(by_all), "", proto.get("paper_note", "")]
-    table = pd.concat([by_all.assign(section="angle"), overall.assign(section="all"),
+    table = pd.concat([by_all.assign(section="angle"), paired.assign(section="vs 0 degrees (paired)"),
+                       overall.assign(section="all"),
                        pose_t.assign(section="tracked pose")], ignore_index=True)
     return "\n".join(md), table, err
