@@ -161,6 +161,8 @@ def run_rotation(proto, ds, exp):
             row["paired_frames"] = int((d.index.get_level_values("method") == "base").sum())
         deltas.append(row)
     paired = pd.DataFrame(deltas)
+    if "paired_frames" in paired:
+        paired["paired_frames"] = paired["paired_frames"].astype("Int64")
     overall = summary_table(err_u, methods)
     overall.insert(1, "label", [METHODS[m] for m in overall["method"]])
     wide_angle = err_u[err_u["angle"].abs() >= 30]
