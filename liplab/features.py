@@ -108,7 +108,7 @@ class ContourSamples:
 def _isoline_points(V, F, field, level):
     """Crossings of ``field == level`` on mesh edges: points (P, 3) and sparse weights (P, V)."""
     fv = field[F]                                                # (T, 3)
-    rows, cols, vals, pts = [], [], [], []
+    rows, vals, pts = [], [], []
     for a, b in ((0, 1), (1, 2), (2, 0)):
         fa, fb = fv[:, a], fv[:, b]
         cross = (fa - level) * (fb - level) < 0

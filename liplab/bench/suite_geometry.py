@@ -91,7 +91,6 @@ def reference_reconstruct(V0, F, mask, pinned, C, layer):
     from liplab.geometry.gradients import deformation_gradients
     from liplab.geometry.laplacian import face_area_weights, gradient_operator
 
-    T = len(F)
     Gr = gradient_operator(V0, F)
     a = face_area_weights(V0, F)
     Mw = sp.diags(np.tile(a, 3))

@@ -156,9 +156,10 @@ class TakeData:
     categories: list[str] = field(default_factory=list)
 
 
-def take_data(take, ctx: SubjectContext, fx: "FeatureExtractor", *, with_layer: bool = True,
+def take_data(take, ctx: SubjectContext, fx, *, with_layer: bool = True,
               reconstructor=None) -> TakeData:
-    """Features (and the correction layer when the take has a truth) of one take."""
+    """Features (and the correction layer when the take has a truth) of one take; ``fx`` is a fitted
+    :class:`liplab.correction.model.FeatureExtractor` (that module imports this one)."""
     C, poses, tracked = canonical_tracker(take)
     inner = outer = camera = None
     if fx.needs_contours():
@@ -178,7 +179,7 @@ def take_data(take, ctx: SubjectContext, fx: "FeatureExtractor", *, with_layer: 
     return TakeData(ctx.name, take.name, X, Y, valid, take.categories() or [""] * len(C))
 
 
-def collect(ds, pairs, fx: "FeatureExtractor", model: FaceModel, *, with_layer: bool = True,
+def collect(ds, pairs, fx, model: FaceModel, *, with_layer: bool = True,
             contexts: dict | None = None) -> list[TakeData]:
     """TakeData of (subject, take name) pairs, with a progress bar; subject contexts cached in ``contexts``."""
     contexts = {} if contexts is None else contexts

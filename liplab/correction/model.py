@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 from sklearn.base import BaseEstimator, clone
 
-from liplab.correction.data import TakeData, face_mask
+from liplab.correction.data import SubjectContext, TakeData, face_mask
 from liplab.errors import InputError
 from liplab.features import (FEATURE_SETS, ContourSamples, ShapePCA, contour_distances, contour_samples,
                              rotation_compensated_distances)
@@ -62,7 +62,7 @@ class FeatureExtractor:
     def needs_contours(self) -> bool:
         return self.feature_set != "pca"
 
-    def transform(self, ctx: "SubjectContext", C_canon, poses, camera=None, inner=None, outer=None) -> np.ndarray:
+    def transform(self, ctx: SubjectContext, C_canon, poses, camera=None, inner=None, outer=None) -> np.ndarray:
         """(F, M) features of canonical tracked shapes; contour maps needed unless feature_set == 'pca'."""
         parts = []
         if self.feature_set in ("pca", "combined"):

@@ -180,7 +180,6 @@ def track_dataset(root, *, subjects: list[str] | None = None, takes: list[str] |
     range; the other takes finish. Results are identical to the in-process run.
     """
     from liplab.dataset import Dataset
-    from liplab.log import progress
 
     st = settings or TrackerSettings()
     model_arg = model                 # what the workers load (a path, None, or the model itself)
@@ -189,7 +188,7 @@ def track_dataset(root, *, subjects: list[str] | None = None, takes: list[str] |
         model = FaceModel.for_dataset(ds.root)
     elif not isinstance(model, FaceModel):
         model = FaceModel.load(model)
-    source = get_source(landmarks)
+    get_source(landmarks)  # an unknown landmark source fails here, before any work
     subj_names = select_names(ds.subjects(), subjects, "subject(s)", f"dataset {ds.root}")
     plan = []
     for sname in subj_names:
