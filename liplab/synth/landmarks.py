@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from liplab.render.labels import LABELS
+from liplab.render.labels import INTERIOR_LABELS, LABELS
 
 _UP, _LO, _SKIN = LABELS["upper_lip"], LABELS["lower_lip"], LABELS["skin"]
 
