@@ -17,7 +17,10 @@ DESCRIPTION = """Import your capture data into a liplab dataset (OpenUSD), or ex
   liplab convert labels   FILE.json  --dataset D --subject S --take T
   liplab convert reference MESH --landmarks FILE --dataset D --subject S
   liplab convert tracker-model NEUTRAL --blendshapes DIR|NPZ --landmarks FILE --dataset D
+  liplab convert categories FILE.txt --dataset D --subject S --take T
+  liplab convert correspondence FILE.npz --dataset D
   liplab convert manifest [FILE.toml] --dataset D
+  liplab convert export-files OUT --dataset D
   liplab convert export-mesh --dataset D --subject S --take T --which GroundTruth OUT(.npz|/folder)
 
 A conversion reads and checks all of its input first, then writes one file
@@ -118,6 +121,9 @@ from the take.
     i.add_argument("--camera", required=True, help="camera name, e.g. mono or cam0")
     i.add_argument("--kind", choices=["frame", "frameInpainted"], default="frame",
                    help="store as the camera's frames (default) or its inpainted frames")
+    i.add_argument("--tattooed", action="store_true",
+                   help="the frames show lip tattoos (studio training takes, §3.2.1): marks the take for `liplab "
+                        "inpaint`, which removes them before contour detection")
     _take_options(i)
     _role_options(i)
 
@@ -257,7 +263,10 @@ within 0.20 w of a lip landmark (48-67); mouth = within 0.6 w of a lip vertex.
 
   liplab convert reference scans/A_neutral.obj --landmarks scans/A_landmarks.txt --dataset mydata --subject A --units mm""")
     r.add_argument("mesh", type=Path, help=".obj, .ply or .npz neutral mesh")
-    r.add_argument("--landmarks", type=Path, default=None, help="68 landmarks: vertex indices or x y z points")
+    r.add_argument("--landmarks", type=Path, default=None,
+                   help="68 landmarks: vertex indices, x y z points or 'triangle b0 b1 b2' lines; or 'views': "
+                        "triangulated by `liplab correspond` from the 2D landmarks of the reference take's studio "
+                        "views (then --lip-mask and --mouth-mask are required)")
     r.add_argument("--lip-mask", type=Path, default=None, help="lip vertices (default: from the landmarks)")
     r.add_argument("--mouth-mask", type=Path, default=None, help="mouth-region vertices (default: from the landmarks)")
     _units(r, "the mesh and landmark points")
@@ -289,7 +298,8 @@ contour that also crosses the mouth region away from the lips is refused.
   liplab convert tracker-model rig/neutral.obj --blendshapes rig/arkit/ --landmarks rig/landmarks.txt --dataset mydata --units mm""")
     tm.add_argument("neutral", type=Path, help="neutral mesh (.obj, .ply, .npz)")
     tm.add_argument("--blendshapes", type=Path, default=None, help="folder of target meshes or .npz")
-    tm.add_argument("--landmarks", type=Path, default=None, help="68 landmark vertex indices (or points)")
+    tm.add_argument("--landmarks", type=Path, default=None,
+                    help="68 landmark vertex indices, points, or 'triangle b0 b1 b2' surface points (exact)")
     tm.add_argument("--identity", type=Path, default=None, help="folder of identity target meshes or .npz")
     tm.add_argument("--lip-mask", type=Path, default=None, help="lip vertices (default: from the landmarks)")
     tm.add_argument("--mouth-mask", type=Path, default=None, help="mouth-region vertices (default: from the landmarks)")
@@ -299,6 +309,44 @@ contour that also crosses the mouth region away from the lips is refused.
     tm.add_argument("--dataset", type=Path, default=None, help="dataset folder: writes DATASET/tracker/model.npz")
     tm.add_argument("--out", type=Path, default=None, help="model file to write instead (.npz)")
     tm.add_argument("--overwrite", action="store_true", help="replace an existing model file")
+
+    ct = sub.add_parser("categories", help="one category label per frame (text) -> the take's frame categories",
+                        formatter_class=fmt, description="""Import what each frame of a take shows, one word per line and per frame
+(e.g. neutral, rolling, pucker, sticky, speech, other): the reports' per-category
+rows (Table 1 "By category") group the frames by it.
+
+  liplab convert categories take1_categories.txt --dataset mydata --subject A --take take1""")
+    ct.add_argument("file", type=Path, help="text file, one category per line")
+    _existing_take(ct, "replace the take's categories")
+
+    co = sub.add_parser("correspondence", help="a known tracker->HQ correspondence (NPZ) -> truth/correspondence.npz",
+                        formatter_class=fmt, description="""Import the true correspondence of the tracker model's vertices on the HQ
+meshes, when it is known (a synthetic world, or a capture registered by other means):
+NPZ with 'tracker_tri_on_hq' (V,) HQ triangle ids and 'tracker_bary_on_hq' (V, 3)
+barycentric coordinates, in the tracker model's vertex order. Written to
+DATASET/truth/correspondence.npz and read only by the evaluation: Table 1's
+true-correspondence metric (true_cm). Without it the reports' primary metric is
+the surface distance. Import the tracker model first.
+
+  liplab convert correspondence truth/correspondence.npz --dataset mydata""")
+    co.add_argument("file", type=Path, help=".npz file")
+    co.add_argument("--dataset", required=True, type=Path, help="dataset folder")
+    co.add_argument("--overwrite", action="store_true", help="replace an existing truth/correspondence.npz")
+
+    ex = sub.add_parser("export-files", help="a whole dataset -> plain files the convert commands read back",
+                        formatter_class=fmt, description="""Write a dataset as plain files: OBJ/PLY mesh sequences, PNG frames,
+OpenCV FileStorage calibrations, OpenFace-style landmark CSVs, label JSON, frame
+categories, the tracker model as blendshape OBJs, the reference captures, the
+true correspondence (if the dataset knows it) and a manifest TOML. The README's
+"Your own capture" script builds a dataset from them with `liplab convert` alone
+(layout: liplab/dataset/plain_files.py).
+
+  liplab convert export-files plain/ --dataset datasets/quick""")
+    ex.add_argument("out", type=Path, help="output folder (missing or empty)")
+    ex.add_argument("--dataset", required=True, type=Path, help="dataset folder")
+    ex.add_argument("--mesh-format", choices=("obj", "ply"), default="ply",
+                    help="HQ mesh files: binary PLY (default; float32 exact and small) or OBJ (9 digits, exact)")
+    ex.add_argument("--overwrite", action="store_true", help="replace a non-empty output folder")
 
     mf = sub.add_parser("manifest", help="the dataset manifest (subjects trainable or held out, take roles) from TOML",
                         formatter_class=fmt, description="""Declare which subjects may be trained on and what every take is for
@@ -338,7 +386,19 @@ def run(args) -> int:
 
     if args.what == "manifest":
         return _run_manifest(args)
-    if args.what == "reference":
+    if args.what == "export-files":
+        from liplab.dataset.plain_files import export_plain_files
+
+        export_plain_files(args.dataset, args.out, mesh_format=args.mesh_format, overwrite=args.overwrite)
+        return 0
+    if args.what == "categories":
+        from liplab.dataset.annotations import convert_categories
+
+        summary = convert_categories(args.file, dataset=args.dataset, subject=args.subject, take=args.take,
+                                     overwrite=args.overwrite)
+    elif args.what == "correspondence":
+        summary = convert.convert_correspondence(args.file, dataset=args.dataset, overwrite=args.overwrite)
+    elif args.what == "reference":
         from liplab.dataset.face_import import convert_reference
 
         summary = convert_reference(args.mesh, dataset=args.dataset, subject=args.subject, landmarks=args.landmarks,
@@ -380,7 +440,8 @@ def run(args) -> int:
         elif args.what == "npz":
             summary = convert.convert_npz(args.file, which=args.which, units=args.units, **common, **rules)
         elif args.what == "images":
-            summary = convert.convert_images(args.source, camera=args.camera, kind=args.kind, **common, **rules)
+            summary = convert.convert_images(args.source, camera=args.camera, kind=args.kind, tattooed=args.tattooed,
+                                             **common, **rules)
         else:
             summary = convert.convert_cameras(args.file, units=args.units, pixel_centre=args.pixel_centre,
                                               camera=args.camera, **common, **rules)

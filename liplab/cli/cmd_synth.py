@@ -24,6 +24,9 @@ def add_arguments(p):
     p.add_argument("--profile", default="default", help="size profile defined in the recipe (default: default)")
     p.add_argument("--subjects", default=None, help="comma-separated subset of subjects (default: all)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    p.add_argument("--export-files", type=Path, default=None, metavar="DIR",
+                   help="also write the generated world as plain files (OBJ, PNG, OpenCV YAML, CSV, JSON, TOML) to "
+                        "DIR, which the README's 'Your own capture' script imports with `liplab convert` alone")
     from liplab.parallel import add_arguments as parallel_arguments
 
     parallel_arguments(p)
@@ -38,4 +41,8 @@ def run(args) -> int:
     secs = ", ".join(f"{k} {v:.1f} s" for k, v in prov["seconds"].items())
     print(f"{args.out}: {prov['frames']} frames of {len(prov['subjects'])} subjects in {prov['seconds_total']:.1f} s "
           f"({secs})")
+    if args.export_files is not None:
+        from liplab.dataset.plain_files import export_plain_files
+
+        export_plain_files(args.out, args.export_files, overwrite=args.overwrite)
     return 0

@@ -50,8 +50,16 @@ def take_attr(take, name: str, default=None):
         return default
 
 
-def take_condition(take) -> str:
-    """The take's illumination condition (``liplab:lighting``), ``default`` when absent."""
+def take_condition(take, manifest=None) -> str:
+    """The take's illumination condition: its condition in the dataset manifest (``manifest``, else its
+    dataset's; ``--condition`` of the converters), else ``liplab:lighting``, else ``default``."""
+    sub = getattr(take, "subject", None)
+    if manifest is None and sub is not None and getattr(sub, "dataset", None) is not None:
+        manifest = sub.dataset.manifest()
+    if manifest is not None and sub is not None:
+        entry = manifest.takes.get((sub.name, take.name))
+        if entry is not None and entry.condition:
+            return str(entry.condition)
     return str(take_attr(take, "lighting", "default"))
 
 
@@ -164,7 +172,7 @@ def plan_training(ds, *, labels_per_condition: int = 8, camera: str = "mono",
         for t, tk in takes:
             if camera not in tk.cameras():
                 continue
-            cond = take_condition(tk)
+            cond = take_condition(tk, man)
             slot = by_cond.setdefault(cond, {"train": [], "fallback": []})
             kind = kinds[t]
             if kind == "train" or kind is None:
@@ -358,11 +366,12 @@ def detect_dataset(root, models, *, subjects: str | None = None, takes: str | No
     if index.get("camera", camera) != camera:
         raise InputError(f"the detectors in {models} were trained for camera {index.get('camera')!r}, not {camera!r}")
     todo = []
+    man = ds.manifest()
     for sub, t in chosen:
         take = sub.take(t)
         if camera not in take.cameras():
             continue
-        cond = condition or take_condition(take)
+        cond = condition or take_condition(take, man)
         if cond not in index["conditions"]:
             raise InputError(f"take {sub.name}/{t} has condition {cond!r} but {models} has detectors for "
                              f"{', '.join(sorted(index['conditions']))}; train them or pass --condition")
@@ -424,10 +433,10 @@ def evaluate_dataset(root, models, *, camera: str = "mono", tol_px: float = 2.0,
             tk = sub.take(t)
             if (s, t) not in man.takes or man.role(s, t) not in kinds or camera not in tk.cameras():
                 continue
-            if f"{s}/{t}" in used or (conditions is not None and take_condition(tk) not in conditions):
+            if f"{s}/{t}" in used or (conditions is not None and take_condition(tk, man) not in conditions):
                 continue
             frames = labelled_frames(sub, tk, camera)
-            pools.setdefault(take_condition(tk), []).extend(frames)
+            pools.setdefault(take_condition(tk, man), []).extend(frames)
     rows = []
     for cond, frames in sorted(pools.items()):
         if max_frames is not None and len(frames) > max_frames:
@@ -485,7 +494,7 @@ def _evaluation_conditions(root, camera: str, kinds) -> list[str]:
         for t in sub.takes():
             tk = sub.take(t)
             if (s, t) in man.takes and man.role(s, t) in kinds and camera in tk.cameras():
-                out.add(take_condition(tk))
+                out.add(take_condition(tk, man))
     return sorted(out)
 
 

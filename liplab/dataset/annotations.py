@@ -374,3 +374,30 @@ def convert_labels(file, *, dataset, subject: str, take: str, camera: str | None
     s.add(f"wrote {n_lines} contour polyline(s) on {len(frames)} frame(s) of camera {cam} ({W}x{H}) of take {take} from "
           f"{file} to {out_path}" + (" (pixel centres moved +0.5 px from OpenCV's)" if shift else ""))
     return s
+
+
+# ---------------------------------------------------------------------- per-frame categories
+def convert_categories(file, *, dataset, subject: str, take: str, overwrite: bool = False):
+    """One category label per frame (a text file, one line per frame; e.g. neutral, rolling, pucker) ->
+    the take's ``liplab:categories`` (the reports' per-category rows)."""
+    from liplab.dataset.convert import Summary, writing_take
+
+    file = Path(file)
+    if not file.is_file():
+        raise InputError(f"category file not found: {file}")
+    labels = [line.strip() for line in file.read_text(errors="replace").splitlines() if line.strip()]
+    bad = next((c for c in labels if not re.match(r"^[A-Za-z0-9_.-]+$", c)), None)
+    if bad is not None:
+        raise InputError(f"{file}: category {bad[:40]!r} is not a word (letters, digits, '_', '-', '.')")
+    with writing_take(dataset, subject, take):
+        t = _open_take(dataset, subject, take)
+        if len(labels) != t.num_frames:
+            raise InputError(f"{file}: {len(labels)} categories but take {take} has {t.num_frames} frames (one line "
+                             f"per frame)")
+        if t.categories() is not None and not overwrite:
+            raise InputError(f"take {take} already has frame categories (use --overwrite to replace them)")
+        t.set_categories(labels)
+        t.save()
+    s = Summary(t.path)
+    s.add(f"wrote {len(labels)} frame categories ({', '.join(sorted(set(labels)))}) from {file} into {t.path}")
+    return s

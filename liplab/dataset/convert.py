@@ -328,7 +328,7 @@ def list_images(folder: Path) -> list[Path]:
 @_one_writer
 def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: str, take: str,
                    kind: str = "frame", fps: float | None = None, start: int | None = None, add: bool = False,
-                   overwrite: bool = False) -> Summary:
+                   overwrite: bool = False, tattooed: bool = False) -> Summary:
     """A folder of images or a video file -> per-frame ``kind`` assets of ``camera`` in a take.
 
     Frames are stored as PNG in a fresh folder ``<subject>/frames/<camera>/<take>[-N]``; PNG inputs are
@@ -372,12 +372,15 @@ def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: 
             if (cam.width, cam.height) != size:
                 raise InputError(f"{source}: images are {size[0]}x{size[1]} but camera {camera} is calibrated "
                                  f"for {cam.width}x{cam.height}")
-        out_dir, removed = assets.install(t, camera, kind, folder, [p.name for p in paths])
+        mark = (lambda tk: tk.write_attribute("", "tattooed", True)) if tattooed else None
+        out_dir, removed = assets.install(t, camera, kind, folder, [p.name for p in paths], before_save=mark)
     s = Summary(t.path)
     s.add(f"wrote {len(paths)} {size[0]}x{size[1]} frames of camera {camera} to {out_dir} and their paths "
           f"({kind}) into {t.path}")
     if removed:
         s.add(f"removed {len(removed)} folder(s) of frames the take no longer references")
+    if tattooed:
+        s.add(f"take {take} marked tattooed: `liplab inpaint` removes the lip tattoos from its frames")
     return s
 
 
@@ -777,4 +780,38 @@ def export_mesh(take: Take, which: str, out: str | os.PathLike, *, fmt: str | No
                comment=f"liplab take {take.name} {which} frame {frame} (cm)")
     s.add(f"wrote {which} of take {take.name}: {len(points)} {fmt.upper()} files ({points.shape[1]} vertices"
           f"{', with UVs' if uv is not None else ''}) to {out}")
+    return s
+
+
+# ---------------------------------------------------------------------- the true correspondence
+def convert_correspondence(file: str | os.PathLike, *, dataset, overwrite: bool = False) -> Summary:
+    """A known tracker->HQ correspondence (NPZ ``tracker_tri_on_hq`` (V,) HQ triangle ids and
+    ``tracker_bary_on_hq`` (V, 3) barycentrics, the tracker model's vertex order) -> the dataset's
+    ``truth/correspondence.npz``: the true-correspondence metric (evaluation only; a synthetic world
+    knows it, a real capture does not)."""
+    from liplab.face_model import FaceModel
+
+    ds = Dataset.open(dataset)
+    out = Path(ds.root) / "truth" / "correspondence.npz"
+    if out.exists() and not overwrite:
+        raise InputError(f"{out} already exists (use --overwrite to replace it)")
+    arrays = load_npz(file, required=("tracker_tri_on_hq", "tracker_bary_on_hq"))
+    tri, bary = np.asarray(arrays["tracker_tri_on_hq"]), np.asarray(arrays["tracker_bary_on_hq"])
+    model_path = Path(ds.root) / "tracker" / "model.npz"
+    if not model_path.is_file():
+        raise InputError(f"{ds.root} has no tracker model yet (convert tracker-model first): the correspondence "
+                         f"embeds its vertices")
+    n = FaceModel.load(model_path).n_vertices
+    if tri.shape != (n,) or bary.shape != (n, 3) or not np.issubdtype(tri.dtype, np.integer):
+        raise InputError(f"{file}: the correspondence must embed the tracker model's {n} vertices: "
+                         f"tracker_tri_on_hq (V,) integers and tracker_bary_on_hq (V, 3), got {tri.dtype} {tri.shape} "
+                         f"and {bary.shape}")
+    if not np.isfinite(bary).all() or tri.min() < 0 or np.abs(bary.sum(1) - 1).max() > 1e-6:
+        raise InputError(f"{file}: tracker_bary_on_hq must be finite barycentrics summing to 1 and triangle ids >= 0")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out, overwrite=True) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+    s = Summary(out)
+    s.add(f"wrote the true correspondence of the {n} tracker vertices from {file} to {out} (evaluation only)")
     return s

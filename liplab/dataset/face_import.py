@@ -123,6 +123,8 @@ def read_landmarks(path: str | os.PathLike, n_vertices: int, scale: float) -> tu
     arr = _load_array(path, "landmarks", ("landmarks", "landmark_vertices", "landmark_indices"))
     if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
         raise InputError(f"{path}: landmarks must be numbers, got {arr.dtype}")
+    if arr.shape == (rg.N_LANDMARKS, 4):  # surface points: 'triangle b0 b1 b2' per landmark
+        return _surface_landmarks(path, arr), None
     if arr.shape == (rg.N_LANDMARKS, 3):
         if not np.isfinite(arr).all():
             raise InputError(f"{path}: landmark {int(np.flatnonzero(~np.isfinite(arr).all(1))[0])} has NaN or Inf")
@@ -142,6 +144,26 @@ def read_landmarks(path: str | os.PathLike, n_vertices: int, scale: float) -> tu
         return idx, None
     raise InputError(f"{path}: landmarks must be {rg.N_LANDMARKS} vertex indices or {rg.N_LANDMARKS} points (68, 3), "
                      f"got shape {arr.shape}")
+
+
+class SurfaceLandmarks:
+    """68 landmarks as surface points of the mesh: triangle ids (68,) and barycentrics (68, 3)."""
+
+    def __init__(self, tri: np.ndarray, bary: np.ndarray):
+        self.tri, self.bary = tri, bary
+
+
+def _surface_landmarks(path: Path, arr: np.ndarray) -> SurfaceLandmarks:
+    if not np.isfinite(arr).all():
+        raise InputError(f"{path}: landmark {int(np.flatnonzero(~np.isfinite(arr).all(1))[0])} has NaN or Inf")
+    tri = arr[:, 0]
+    if np.any(tri != np.round(tri)) or tri.min() < 0:
+        raise InputError(f"{path}: 'triangle b0 b1 b2' landmarks need whole, 0-based triangle indices")
+    bary = arr[:, 1:].astype(np.float64)
+    if bary.min() < -1e-6 or np.abs(bary.sum(1) - 1).max() > 1e-6:
+        raise InputError(f"{path}: barycentric coordinates must be >= 0 and sum to 1 (landmark "
+                         f"{int(np.argmax(np.abs(bary.sum(1) - 1)))})")
+    return SurfaceLandmarks(tri.astype(np.int64), bary)
 
 
 def read_mask(path: str | os.PathLike | None, n_vertices: int, what: str) -> np.ndarray | None:
@@ -203,6 +225,12 @@ def vertex_embedding(F: np.ndarray, idx: np.ndarray, what: str) -> tuple[np.ndar
 def _landmarks_on(V, F, idx, pts, what: str, *, tolerance: float = 0.2):
     """(landmark points (68, 3), triangle ids, barycentrics, source text); points farther than
     ``tolerance`` x the mouth width from the surface are refused (wrong units or another mesh)."""
+    if isinstance(idx, SurfaceLandmarks):
+        if idx.tri.max() >= len(F):
+            raise InputError(f"{what}: landmark {int(np.argmax(idx.tri))} is on triangle {int(idx.tri.max())}, outside "
+                             f"the mesh's 0..{len(F) - 1}")
+        P = np.einsum("lkc,lk->lc", V[F[idx.tri]], idx.bary)
+        return P, idx.tri, idx.bary, "68 landmark surface points (triangle, barycentrics)"
     if idx is not None:
         tri, bary = vertex_embedding(F, idx, what)
         return V[idx], tri, bary, "68 landmark vertices"
@@ -264,16 +292,20 @@ def convert_reference(mesh, *, dataset, subject: str, landmarks=None, lip_mask=N
                 landmarks = mesh
     if landmarks is None:
         raise InputError(f"{mesh}: a reference capture needs its 68 landmarks: pass --landmarks FILE (68 vertex indices "
-                         f"or 68 'x y z' lines, iBUG order)")
-    idx, pts = read_landmarks(landmarks, len(V), scale)
+                         f"or 68 'x y z' lines, iBUG order), or --landmarks views (triangulated from the reference "
+                         f"take's studio views)")
     what = f"reference {mesh.name}"
+    if str(landmarks) == VIEWS and not Path(landmarks).exists():
+        return _reference_from_views(V, F, uv, mesh, dataset=dataset, subject=subject, lip_mask=lip_mask,
+                                     mouth_mask=mouth_mask, what=what)
+    idx, pts = read_landmarks(landmarks, len(V), scale)
     check_areas(V.astype(np.float32), F, what)
     L, _, _, lm_text = _landmarks_on(V, F, idx, pts, what)
     lip = read_mask(lip_mask, len(V), "lip mask")
     mouth = read_mask(mouth_mask, len(V), "mouth mask")
     lip, mouth, _, _, derived = _regions_for(V, F, L, lip, mouth, field=np.zeros(len(V)), level=0.0, what=what)
     extra = {"lip_vertices": lip}
-    if idx is not None:
+    if idx is not None and not isinstance(idx, SurfaceLandmarks):
         extra["landmark_vertices"] = idx
     ds = open_dataset(dataset)
     subj = ds.subject(subject) if subject in ds.subjects() else ds.add_subject(subject)
@@ -283,6 +315,33 @@ def convert_reference(mesh, *, dataset, subject: str, landmarks=None, lip_mask=N
           f"lip mask {int(lip.sum())} and mouth mask {int(mouth.sum())} vertices"
           + (f" ({', '.join(derived)} derived from the landmarks)" if derived else "")
           + f" from {mesh} into {subj.dir / 'subject.usda'} /Subject/Reference")
+    return s
+
+
+VIEWS = "views"
+
+
+def _reference_from_views(V, F, uv, mesh, *, dataset, subject, lip_mask, mouth_mask, what):
+    """A reference capture whose 68 landmarks are triangulated later, by `liplab correspond`, from the 2D
+    landmarks of the reference take's calibrated studio views (as a multi-view studio captures them):
+    the lip and mouth masks cannot be derived then and must be given."""
+    from liplab.dataset.convert import Summary, open_dataset
+    from liplab.dataset.take import check_areas
+
+    if lip_mask is None or mouth_mask is None:
+        raise InputError(f"{mesh}: --landmarks views needs --lip-mask and --mouth-mask (without 3D landmarks there "
+                         f"is nothing to derive them from)")
+    check_areas(V.astype(np.float32), F, what)
+    lip = read_mask(lip_mask, len(V), "lip mask")
+    mouth = read_mask(mouth_mask, len(V), "mouth mask")
+    ds = open_dataset(dataset)
+    subj = ds.subject(subject) if subject in ds.subjects() else ds.add_subject(subject)
+    subj.write_reference(V.astype(np.float32), F.astype(np.int32), uv=uv, landmarks=None, mouth_mask=mouth,
+                         extra={"lip_vertices": lip})
+    s = Summary(subj.dir / "subject.usda")
+    s.add(f"wrote the reference capture of {subject}: {len(V)} vertices, {len(F)} triangles (cm), lip mask "
+          f"{int(lip.sum())} and mouth mask {int(mouth.sum())} vertices, 68 landmarks to be triangulated from the "
+          f"reference take's studio views (liplab correspond) from {mesh} into {subj.dir / 'subject.usda'}")
     return s
 
 
@@ -365,10 +424,11 @@ def convert_tracker_model(neutral, *, blendshapes=None, landmarks=None, dataset=
     if out is None:
         if dataset is None:
             raise InputError("give --dataset (the model goes to DATASET/tracker/model.npz) or --out FILE.npz")
-        if not (Path(dataset) / "dataset.usda").is_file():
+        root = Path(dataset)
+        if not (root / "dataset.usda").is_file() and root.exists() and (not root.is_dir() or any(root.iterdir())):
             from liplab.dataset.dataset import Dataset
 
-            Dataset.open(dataset)  # the one-line reason it is not a dataset
+            Dataset.open(dataset)  # the one-line reason it is not a dataset (a missing one is created)
         out = Path(dataset) / "tracker" / "model.npz"
     out = Path(out)
     if out.suffix != ".npz":
@@ -417,6 +477,10 @@ def convert_tracker_model(neutral, *, blendshapes=None, landmarks=None, dataset=
                                                    "derived": derived}}
     model = FaceModel(arrays, meta, source=what)           # every check of a model file, before writing
     contour_samples(model.neutral, model.faces, model.contour_field, model.contour_level, model.mouth_vertices)
+    if dataset is not None and not (Path(dataset) / "dataset.usda").is_file():
+        from liplab.dataset.convert import open_dataset
+
+        open_dataset(dataset)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_model(out, arrays, meta, overwrite=overwrite)
     FaceModel.load(out)
