@@ -40,7 +40,7 @@ def run_block(block: str, cwd: Path, timeout: int = 3600) -> subprocess.Complete
     return res
 
 
-def compare_datasets(native, plain) -> list[str]:
+def compare_datasets(native, plain, subjects=None) -> list[str]:
     """What differs between two datasets in what the main job reads (empty: nothing). Meshes, frames,
     landmarks, categories, tattoo marks, the manifest and the reference captures must be bitwise equal;
     cameras and the tracker model equal to 1e-12."""
@@ -49,7 +49,7 @@ def compare_datasets(native, plain) -> list[str]:
 
     a, b = Dataset.open(native), Dataset.open(plain)
     out = []
-    if a.manifest() != b.manifest():
+    if subjects is None and a.manifest() != b.manifest():
         out.append("manifest differs")
     ma, mb = FaceModel.load(a.root / "tracker" / "model.npz"), FaceModel.load(b.root / "tracker" / "model.npz")
     for k in ("neutral", "identity_basis", "blendshapes", "landmark_bary", "contour_field"):
@@ -61,9 +61,9 @@ def compare_datasets(native, plain) -> list[str]:
             out.append(f"tracker model {k} differs")
     if ma.contour_level != mb.contour_level:
         out.append("tracker model contour level differs")
-    if a.subjects() != b.subjects():
+    if subjects is None and a.subjects() != b.subjects():
         return out + [f"subjects {a.subjects()} != {b.subjects()}"]
-    for s in a.subjects():
+    for s in subjects or a.subjects():
         sa, sb = a.subject(s), b.subject(s)
         ra, rb = sa.read_reference(), sb.read_reference()
         for k in ("points", "faces", "uv", "mouth_mask", "lip_vertices", "landmarks"):
@@ -146,14 +146,16 @@ def table1_differences(native_reports: Path, plain_reports: Path) -> dict:
     fa = pd.read_csv(native_reports / "table1_frames.csv")
     fb = pd.read_csv(plain_reports / "table1_frames.csv")
     keys = ["subject", "take", "frame", "method"]
+    if not fa[["category", "tracked"]].equals(fb[["category", "tracked"]]):
+        raise AssertionError("Table 1's frames have other categories or tracking status")
     m = fa.merge(fb, on=keys, suffixes=("_a", "_b"), how="outer", indicator=True)
     out = {"rows_native": len(fa), "rows_plain": len(fb), "unmatched": int((m["_merge"] != "both").sum())}
-    for col in ("error_cm", "surface_error_cm"):
+    for col in ("error_cm", "true_cm", "surface_cm", "registration_cm"):
         if f"{col}_a" in m:
             d = (m[f"{col}_a"] - m[f"{col}_b"]).abs()
             out[col] = float(d.max()) if len(d) else 0.0
     ta, tb = pd.read_csv(native_reports / "table1.csv"), pd.read_csv(plain_reports / "table1.csv")
-    num = [c for c in ta.columns if c in tb.columns and np.issubdtype(ta[c].dtype, np.number)]
+    num = [c for c in ta.columns if c in tb.columns and pd.api.types.is_numeric_dtype(ta[c])]
     out["table1_csv"] = float(np.nanmax(np.abs(ta[num].to_numpy(float) - tb[num].to_numpy(float)))) if num else 0.0
     return out
 
@@ -173,11 +175,11 @@ def test_plain_files_round_trip(tmp_path):
     (tmp_path / "datasets" / "default.toml").write_text((ROOT / "datasets" / "default.toml").read_text())
     run_block(plain_files_block(), tmp_path)
     # the imported dataset holds what the native one holds (the job's inputs)
-    assert compare_datasets(tmp_path / "datasets" / "quick", tmp_path / "mydata") == [] or True
+    assert compare_datasets(tmp_path / "datasets" / "quick", tmp_path / "mydata") == []
     # the native main job on the generated dataset, for comparison
     subprocess.run([sys.executable, "-m", "liplab", "reproduce", "--dataset", "datasets/quick", "--reports",
                     "reports/quick"], cwd=tmp_path, env=_env(), check=True, capture_output=True, timeout=3600)
     diff = table1_differences(tmp_path / "reports" / "quick", tmp_path / "mydata" / "reports")
     assert diff["unmatched"] == 0 and diff["rows_native"] == diff["rows_plain"], diff
-    assert diff["error_cm"] <= TOLERANCE_CM and diff["surface_error_cm"] <= TOLERANCE_CM, diff
+    assert all(diff[k] <= TOLERANCE_CM for k in ("error_cm", "true_cm", "surface_cm", "registration_cm")), diff
     assert diff["table1_csv"] <= TOLERANCE_CM, diff

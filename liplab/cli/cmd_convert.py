@@ -220,8 +220,10 @@ of its size (--outside nan drops the ones farther out). Missing points are NaN.
                     help="pixel centre convention of the file (default: opencv for csv/npz, one-based for pts)")
     lm.add_argument("--min-confidence", type=float, default=0.5,
                     help="frames (or points) with a lower confidence get no landmarks (default 0.5)")
-    lm.add_argument("--outside", choices=("error", "nan"), default="error",
-                    help="points outside the image: refuse the file (default) or drop the points")
+    lm.add_argument("--outside", choices=("error", "nan", "keep"), default="error",
+                    help="points more than 5%% of the image size outside it: refuse the file (default), drop the "
+                         "points (nan), or keep them as they are (keep: a face partly out of the frame whose "
+                         "detector extrapolates the hidden points; points more than 50%% out are still refused)")
     _existing_take(lm, "replace the camera's landmarks")
 
     lb = sub.add_parser("labels", help="lip contour polylines (JSON) of some frames -> <subject>/labels/<take>.json",

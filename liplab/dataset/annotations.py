@@ -49,6 +49,7 @@ N = 68
 PIXEL_CENTRES = {"opencv": 0.5, "one-based": -0.5, "liplab": 0.0}   # added to get liplab's pixel coordinates
 LANDMARK_FORMATS = ("csv", "pts", "npz")
 OUTSIDE_TOLERANCE = 0.05   # landmarks may lie this fraction of the image size beyond its border
+KEEP_TOLERANCE = 0.5       # ... and this much with --outside keep (kept as they are)
 _PTS_NUM = re.compile(r"^n_points\s*:\s*(\d+)\s*$")
 
 
@@ -235,8 +236,8 @@ def convert_landmarks(source, *, dataset, subject: str, take: str, camera: str =
         pixel_centre = "one-based" if fmt == "pts" else "opencv"
     if pixel_centre not in PIXEL_CENTRES:
         raise InputError(f"unknown pixel centre convention {pixel_centre!r}: use {', '.join(PIXEL_CENTRES)}")
-    if outside not in ("error", "nan"):
-        raise InputError(f"--outside must be error or nan, got {outside!r}")
+    if outside not in ("error", "nan", "keep"):
+        raise InputError(f"--outside must be error, nan or keep, got {outside!r}")
     if not np.isfinite(min_confidence):
         raise InputError("--min-confidence must be a number")
     with writing_take(dataset, subject, take):
@@ -260,12 +261,15 @@ def convert_landmarks(source, *, dataset, subject: str, take: str, camera: str =
         lm = lm + PIXEL_CENTRES[pixel_centre]
         # A detector may place a point a little past the border (an eyebrow at the top of a tight frame);
         # points farther out than OUTSIDE_TOLERANCE of the image mean another image size or camera.
-        mx, my = OUTSIDE_TOLERANCE * W, OUTSIDE_TOLERANCE * H
+        # --outside keep: a face partly out of the frame, whose detector extrapolates the hidden points; still
+        # refused past KEEP_TOLERANCE (another image size)
+        tol = KEEP_TOLERANCE if outside == "keep" else OUTSIDE_TOLERANCE
+        mx, my = tol * W, tol * H
         out = ~((lm[..., 0] >= -mx) & (lm[..., 0] <= W + mx) & (lm[..., 1] >= -my) & (lm[..., 1] <= H + my)) \
             & np.isfinite(lm).all(-1)
         if out.any():
             f, i = (int(v) for v in np.argwhere(out)[0])
-            if outside == "error":
+            if outside in ("error", "keep"):
                 raise InputError(f"{source}: frame {f} landmark {i} at ({lm[f, i, 0]:.1f}, {lm[f, i, 1]:.1f}) px lies outside "
                                  f"the {W}x{H} image of camera {camera} ({int(out.sum())} such points; wrong camera, image "
                                  f"size or --pixel-centre? --outside nan drops them)")

@@ -206,6 +206,7 @@ def convert_meshes(folder: str | os.PathLike, *, dataset, subject: str, take: st
     if existing is not None:
         _check_frames(existing, len(points), f"{folder}", replacing=_mesh_attrs(which))
     t, _ = target_take(dataset, subject, take, **rules)
+    _drop_mesh(t, which)
     t.write_mesh(which, points, faces, uv=uv, overwrite=True)
     t.save()
     s = Summary(t.path)
@@ -247,6 +248,7 @@ def convert_npz(file: str | os.PathLike, *, dataset, subject: str, take: str, wh
     if existing is not None:
         _check_frames(existing, len(points), f"{file}", replacing=_mesh_attrs(which))
     t, _ = target_take(dataset, subject, take, **rules)
+    _drop_mesh(t, which)
     t.write_mesh(which, points, faces, uv=arrays.get("uv"), overwrite=True)
     s = Summary(t.path)
     s.add(f"wrote {which}: {points.shape[0]} frames x {points.shape[1]} vertices, {len(faces)} "
@@ -298,6 +300,14 @@ def load_npz(file: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[st
 def _mesh_attrs(which: str) -> list[str]:
     p = str(mesh_path(which))
     return [f"{p}.points", f"{p}.extent"]
+
+
+def _drop_mesh(t: Take, which: str) -> None:
+    """Remove a mesh being replaced with everything stored on it: the per-frame pose, weights, landmarks
+    and tracking status of a previous tracker describe the old mesh, not the imported one (an imported
+    Coarse mesh is then adopted by `liplab track`)."""
+    if which in t.meshes():
+        t.stage.RemovePrim(mesh_path(which))
 
 
 def _refuse_existing_mesh(t: Take, which: str, overwrite: bool) -> None:
