@@ -169,6 +169,48 @@ def test_readme_block_is_plain_convert():
     assert "--export-files plain" in block and "python" not in block
 
 
+@pytest.fixture
+def tiny(tmp_path, capsys):
+    from bad_inputs.inputs import build_tiny
+    from liplab.cli import main
+
+    ds = build_tiny(lambda *a: (main([str(x) for x in a]), "", ""), tmp_path / "tiny")
+    capsys.readouterr()
+    return ds
+
+
+def test_new_converters_on_the_tiny_take(cli, tiny, tmp_path):
+    """categories, images --tattooed, a replaced Coarse mesh (imported: adopted), correspondence refusals."""
+    from bad_inputs.inputs import grid_faces, grid_points, write_images
+    from liplab.dataset import Dataset
+    from liplab.tracking.adopt import is_imported
+
+    common = ["--dataset", tiny, "--subject", "S1", "--take", "T1"]
+    (tmp_path / "cats.txt").write_text("neutral\nrolling\nrolling\npucker\n")
+    code, _, err = cli("convert", "categories", tmp_path / "cats.txt", *common)
+    assert code == 0, err
+    take = Dataset.open(tiny).subject("S1").take("T1")
+    assert take.categories() == ["neutral", "rolling", "rolling", "pucker"]
+    assert cli("convert", "categories", tmp_path / "cats.txt", *common)[0] == 2          # needs --overwrite
+    write_images(tmp_path / "frames", seed=3)
+    code, _, err = cli("convert", "images", tmp_path / "frames", *common, "--camera", "mono", "--add", "--overwrite",
+                       "--tattooed")
+    assert code == 0, err
+    take = Dataset.open(tiny).subject("S1").take("T1")
+    assert take.read_attribute("", "tattooed") is True or take.read_attribute("", "tattooed") == 1
+    # a Coarse mesh replaced by another tracker's (no pose, no weights): the old pose goes with the old mesh
+    assert not is_imported(take)
+    np.savez(tmp_path / "other.npz", points=grid_points() * 1.02, faces=grid_faces())
+    code, _, err = cli("convert", "npz", tmp_path / "other.npz", *common, "--as", "Coarse", "--add", "--overwrite")
+    assert code == 0, err
+    take = Dataset.open(tiny).subject("S1").take("T1")
+    assert is_imported(take) and take.frame_data("Tracker/Coarse") == []
+    # a correspondence needs the tracker model it embeds
+    np.savez(tmp_path / "corr.npz", tracker_tri_on_hq=np.zeros(12, np.int64), tracker_bary_on_hq=np.full((12, 3), 1 / 3))
+    code, _, err = cli("convert", "correspondence", tmp_path / "corr.npz", "--dataset", tiny)
+    assert code == 2 and "has no tracker model yet" in err and not (tiny / "truth").exists()
+
+
 @pytest.mark.slow
 def test_plain_files_round_trip(tmp_path):
     (tmp_path / "datasets").mkdir()
