@@ -84,10 +84,25 @@ def adopt_identity(subject, model: FaceModel, *, take: str = "reference") -> np.
     return alpha
 
 
+def blendshape_weights(model: FaceModel, X: np.ndarray, C0: np.ndarray) -> np.ndarray:
+    """(F, B) float32 blendshape weights in [0, 1] of canonical meshes ``X`` (F, V, 3) over the subject's
+    neutral ``C0``, by bounded least squares on every vertex (what the Contour baseline starts from; the
+    correction's features come from the meshes, not from these weights)."""
+    from scipy.optimize import lsq_linear
+
+    A = np.asarray(model.blendshapes, np.float64).reshape(model.n_blendshapes, -1).T     # (3V, B)
+    Q, R = np.linalg.qr(A)                   # ||A w - b|| = ||R w - Q^T b|| + const: a (B, B) problem per frame
+    rhs = (np.asarray(X, np.float64) - C0).reshape(len(X), -1) @ Q
+    out = np.empty((len(X), model.n_blendshapes), np.float32)
+    for f in range(len(X)):
+        out[f] = lsq_linear(R, rhs[f], bounds=(0.0, 1.0), method="bvls").x
+    return out
+
+
 def adopt_take(take, model: FaceModel, alpha: np.ndarray, *, overwrite: bool = False) -> int:
-    """Estimate and write the model→world pose of every frame of an imported Coarse mesh (and the
-    tracked flags); returns the number of frames."""
-    from liplab.geometry.poses import invert_pose
+    """Estimate and write the model→world pose of every frame of an imported Coarse mesh, its blendshape
+    weights when it has none (:func:`blendshape_weights`) and the tracked flags; returns the number of frames."""
+    from liplab.geometry.poses import apply_pose, invert_pose
 
     if "pose" in take.frame_data(COARSE) and not overwrite:
         raise InputError(f"take {take.name} already has tracker poses (use --overwrite to re-estimate them)")
@@ -99,6 +114,8 @@ def adopt_take(take, model: FaceModel, alpha: np.ndarray, *, overwrite: bool = F
     C0 = model.shape(alpha, np.zeros(model.n_blendshapes))
     world_to_model = similarity_poses(C[:, stable], C0[stable])
     take.write_frame_data(COARSE, "pose", invert_pose(world_to_model))
+    if "weights" not in take.frame_data(COARSE) or overwrite:
+        take.write_frame_data(COARSE, "weights", blendshape_weights(model, apply_pose(world_to_model, C), C0))
     take.write_frame_data(COARSE, "tracked", np.ones(len(C), np.uint8))
     take.write_attribute(COARSE, "source", "adopted (another tracker's mesh; pose estimated by liplab)")
     take.save()
