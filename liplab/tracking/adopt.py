@@ -29,9 +29,20 @@ COARSE = "Tracker/Coarse"
 RIDGE = 1e-3            # identity coefficients: a small ridge keeps an under-determined basis stable
 
 
+ADOPTED = "adopted (another tracker's mesh; pose estimated by liplab)"
+
+
 def is_imported(take) -> bool:
-    """A take whose Coarse mesh has no liplab pose (made by another tracker)."""
-    return "Coarse" in take.meshes() and "pose" not in take.frame_data(COARSE)
+    """A take whose Coarse mesh another tracker made: no liplab pose yet, or adopted before (its pose
+    estimated by :func:`adopt_take`; a rerun of ``liplab track`` adopts it again, never re-tracks it)."""
+    if "Coarse" not in take.meshes():
+        return False
+    if "pose" not in take.frame_data(COARSE):
+        return True
+    try:
+        return str(take.read_attribute(COARSE, "source")) == ADOPTED
+    except InputError:
+        return False
 
 
 def similarity_poses(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -117,6 +128,6 @@ def adopt_take(take, model: FaceModel, alpha: np.ndarray, *, overwrite: bool = F
     if "weights" not in take.frame_data(COARSE) or overwrite:
         take.write_frame_data(COARSE, "weights", blendshape_weights(model, apply_pose(world_to_model, C), C0))
     take.write_frame_data(COARSE, "tracked", np.ones(len(C), np.uint8))
-    take.write_attribute(COARSE, "source", "adopted (another tracker's mesh; pose estimated by liplab)")
+    take.write_attribute(COARSE, "source", ADOPTED)
     take.save()
     return len(C)
