@@ -309,9 +309,13 @@ def run_front_end(proto, ds, exp):
     models = ds.root / proto.get("detectors", "detectors")
     parts, tables = [], []
     ex = getattr(exp, "executor", None)      # on a cluster: one task per take / per condition
-    md_i, df_i = inpaint_report(ds.root, step=int(proto.get("inpaint_step", 1)), executor=ex)
-    parts += [md_i]                        # (the section brings its own heading)
-    tables.append(df_i.assign(section="inpainting"))
+    if any((ds.root / s / "truth" / "clean").is_dir() for s in ds.subjects()):
+        md_i, df_i = inpaint_report(ds.root, step=int(proto.get("inpaint_step", 1)), executor=ex)
+        parts += [md_i]                        # (the section brings its own heading)
+        tables.append(df_i.assign(section="inpainting"))
+    else:   # a capture (or plain-file import) has no hidden un-tattooed frames to score the inpainting against
+        parts += ["## Tattoo inpainting (§3.2.1)", "", "Not measured: the dataset has no hidden un-tattooed frames "
+                  "(`<subject>/truth/clean/`, which only `liplab synth` writes).", ""]
     tol = float(proto.get("tolerance_px", 2.0))
     if (models / "detectors.json").exists():
         rows = contours_eval(ds.root, models, tol_px=tol, max_frames=proto.get("contour_frames"), executor=ex)
