@@ -11,7 +11,7 @@ convert`` alone (``tests/test_plain_files.py`` runs it and compares the reports)
     DIR/tracker/blendshapes/NNN_<name>.obj    one target per blendshape (neutral + displacement)
     DIR/tracker/identity/NN.obj               one target per identity direction
     DIR/tracker/landmarks.txt                 68 lines 'triangle b0 b1 b2' (surface points)
-    DIR/tracker/{lip_mask,mouth_mask,contour_field,contour_level}.txt
+    DIR/tracker/{lip_mask,mouth_mask,contour_field,contour_level,units}.txt   (units: of the meshes, --units)
     DIR/subjects/<S>/reference.obj          the reference capture (convert reference), cm, with UVs;
     DIR/subjects/<S>/reference_{lip,mouth}_mask.txt   its masks; its 68 landmarks are triangulated from
                                               the reference take's studio views (--landmarks views), or
@@ -152,6 +152,7 @@ def export_plain_files(dataset, out: str | os.PathLike, *, mesh_format: str = "p
     _txt(tdir / "mouth_mask.txt", np.flatnonzero(model.mouth_vertices), "%d")
     _txt(tdir / "contour_field.txt", np.asarray(model.contour_field, np.float64), "%.17g")
     (tdir / "contour_level.txt").write_text(repr(float(model.contour_level)) + "\n")
+    (tdir / "units.txt").write_text(f"{model.units}\n")     # the model's own units (the synthetic tracker's: mm)
     lines.append(f"tracker model: {model.n_vertices} vertices, {len(model.blendshape_names)} blendshapes, "
                  f"{len(model.identity_basis)} identity directions -> {tdir}")
 

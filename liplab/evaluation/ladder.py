@@ -116,6 +116,11 @@ def run_ladder(proto, ds, exp):
         raise ProtocolSkipped(f"{ds.root} has no known correspondence (truth/correspondence.npz): the ladder needs the "
                          "world's truth; run it on a synthetic dataset")
     subs = train_subjects(ds)
+    missing = [f"{s}/{t}" for s, t in ds.manifest().takes_with("train", subs)
+               if not (Path(ds.root) / s / "truth" / f"{t}.npz").is_file()]
+    if missing:
+        raise ProtocolSkipped(f"{ds.root} has no true expression controls for {missing[0]} (truth/<take>.npz, written "
+                              f"only by `liplab synth`): the ladder's oracle rungs need them")
     subjects = proto.get("test_subjects") or subs
     check_subjects(ds, subjects, "test subjects")
     specs = standard_specs(ds)
