@@ -34,7 +34,7 @@ import pandas as pd
 
 from liplab.errors import InputError
 from liplab.evaluation.registry import ProtocolSkipped, protocol
-from liplab.evaluation.tables import check_subjects, md_table, metrics_note, ordering_checks, summary_table
+from liplab.evaluation.tables import check_subjects, md_table, ordering_checks, summary_table
 from liplab.log import log
 
 RUNGS = {
@@ -202,8 +202,7 @@ def run_ladder(proto, ds, exp):
                       + [cv_row(name, m.best_params_, m.cv_results_)
                          for name, m in (("oracle_features", m_oracle), ("ours_true_targets", m_ours_t),
                                          ("oracle_features_true_targets", m_oracle_t)) if m is not None])
-    md = [metrics_note(exp), "",
-          "## The ladder (all test frames of " + ", ".join(subjects) + "; MS training set)", "",
+    md = ["## The ladder (all test frames of " + ", ".join(subjects) + "; MS training set)", "",
           md_table(t[["method", "rung", "frames", "mean_cm", "ci95_lo_cm", "ci95_hi_cm", "vs_base_pct",
                        "true_mean_cm", "surface_mean_cm", "registration_mean_cm"]]), "",
           "## Orderings (paired bootstrap, primary metric)", "", md_table(checks), ""]
