@@ -78,6 +78,7 @@ def take_meshes(exp, spec, cm, subject: str, take: str, variants: dict) -> tuple
     """World meshes of Base and of each variant label -> (Smoother or None, fallback T or None) on one
     take, the (F,) OOD score and the (F,) layer weights of each variant."""
     from liplab.correction import canonical_tracker, corrected_meshes
+    from liplab.geometry.poses import apply_pose
 
     tk = exp.ds.subject(subject).take(take)
     td = exp.test_data(subject, take, spec.feature_set, spec.rotation_compensation, with_layer=False)
@@ -89,6 +90,9 @@ def take_meshes(exp, spec, cm, subject: str, take: str, variants: dict) -> tuple
         V, o, w = corrected_meshes(C, poses, td.X, td.valid, cm, rec, label=f"{label} {subject}/{take}", smooth=sm,
                                    fallback=fb, fps=tk.fps, return_weights=True)
         meshes[label], weights[label], ood = V, w, o
+        if sm is not None and sm.on == "mesh":
+            # the floor of a mesh smoother: the same filter on the tracker's own shapes, no correction
+            meshes[f"base {label}"] = apply_pose(poses, sm.apply(C, td.valid, tk.fps))
     return meshes, ood, weights
 
 
@@ -202,7 +206,9 @@ def run_temporal(proto, ds, exp):
     rows1 = []
     for g in groups + ["all"]:
         for m, label in (("base", "Base (tracker)"), ("ours", "Ours (MS)"),
-                         (cv_label, f"Ours + CV smoothing ({chosen.spec()})"), ("truth", "truth")):
+                         (cv_label, f"Ours + CV smoothing ({chosen.spec()})"),
+                         (f"base {cv_label}", f"Base + the same smoothing ({chosen.spec()}; no correction)"),
+                         ("truth", "truth")):
             r = tab[(tab["group"] == g) & (tab["method"] == m)]
             if len(r) and not (m == cv_label and m == "ours" and label.startswith("Ours +")):
                 rows1.append({"group": GROUP_LABELS.get(g, g), "method": label, "frames": int(r["frames"].iloc[0]),
@@ -242,6 +248,14 @@ def run_temporal(proto, ds, exp):
                   f"{dc['diff_cm']:+.4f} cm (95% [{dc['ci95_lo_cm']}, {dc['ci95_hi_cm']}], {_verdict(dc)}), "
                   f"its jitter by {100 * (allrow(cv_label)['jitter'] - allrow('ours')['jitter']) / allrow('ours')['jitter']:+.1f}%")
                + ". This is the default of `liplab correct --smooth auto` for a model trained this way.")
+    if cv_label != "ours" and chosen.on == "mesh":
+        # the floor that explains a smoothing gain: the same filter on the tracker's shapes, no correction
+        db = _paired(err, cv_label, f"base {cv_label}", None)
+        dbb = _paired(err, f"base {cv_label}", "base", None)
+        cv_note += (f" The same filter on Base alone (no correction) changes Base's error by {dbb['diff_cm']:+.4f} cm "
+                    f"(95% [{dbb['ci95_lo_cm']}, {dbb['ci95_hi_cm']}], {_verdict(dbb)}); smoothed Ours against "
+                    f"smoothed Base: {db['diff_cm']:+.4f} cm (95% [{db['ci95_lo_cm']}, {db['ci95_hi_cm']}], "
+                    f"{_verdict(db)}) — what the correction adds once both are filtered.")
     md = ["## Jitter (mean |x_{f+1} − 2x_f + x_{f−1}| of the lip vertices, cm/frame², head motion removed)", "",
           "Each frame's rigid motion is removed first (Kabsch on the skull-attached vertices onto the subject's "
           "neutral), the same way for every row, so the jitter is that of the mouth's shape. `truth`: the HQ "
