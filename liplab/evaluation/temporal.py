@@ -160,17 +160,24 @@ def _cv_table_md(cv: dict, kind: str) -> str:
     return md_table(t)
 
 
+def _study(proto, ds, exp):
+    """What both studies start from: the (group, subject, take) triples, the MS model (spec and
+    fitted CorrectionModel) and its temporal cross-validation on the training clips."""
+    pairs = study_takes(ds, proto.get("groups", GROUPS))
+    if not pairs:
+        raise ProtocolSkipped("the dataset has no test, outdoor or unseen-subject take with ground truth")
+    spec, cm = ms_model(ds, exp)
+    cv = training_cv(ds, exp, spec, cm)
+    return pairs, spec, cm, cv
+
+
 # ----------------------------------------------------------------------------------------- temporal
 @protocol("temporal", "groups")
 def run_temporal(proto, ds, exp):
     from liplab.correction import temporal
     from liplab.evaluation.experiments import frame_errors
 
-    pairs = study_takes(ds, proto.get("groups", GROUPS))
-    if not pairs:
-        raise ProtocolSkipped("the dataset has no test, outdoor or unseen-subject take with ground truth")
-    spec, cm = ms_model(ds, exp)
-    cv = training_cv(ds, exp, spec, cm)
+    pairs, spec, cm, cv = _study(proto, ds, exp)
     chosen = temporal.parse_smooth(cv["smooth"])
     variants = {"ours": (None, None)}
     for sm in temporal.CANDIDATES:
@@ -301,11 +308,7 @@ def ood_stats(ood: np.ndarray, gain: np.ndarray) -> dict:
 def run_ood(proto, ds, exp):
     from liplab.evaluation.experiments import frame_errors
 
-    pairs = study_takes(ds, proto.get("groups", GROUPS))
-    if not pairs:
-        raise ProtocolSkipped("the dataset has no test, outdoor or unseen-subject take with ground truth")
-    spec, cm = ms_model(ds, exp)
-    cv = training_cv(ds, exp, spec, cm)
+    pairs, spec, cm, cv = _study(proto, ds, exp)
     from liplab.correction import temporal
 
     sm = temporal.parse_smooth(cv["smooth"])
