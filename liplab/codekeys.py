@@ -12,6 +12,8 @@ import functools
 import hashlib
 from pathlib import Path
 
+from liplab.errors import InputError
+
 PACKAGE = Path(__file__).resolve().parent
 
 def _module_file(name: str) -> Path | None:
@@ -71,8 +73,12 @@ def code_key(*modules: str) -> str:
     """Content hash of the sources of the import closures of ``modules``."""
     h = hashlib.sha256()
     for m in sorted(set().union(*(import_closure(x) for x in modules))):
+        f = _module_file(m)
+        if f is None:  # e.g. a source file moved or deleted while a long job runs
+            raise InputError(f"liplab module {m} has no source file under {PACKAGE}: was the code changed "
+                             f"while this job ran? Rerun it")
         h.update(m.encode())
-        h.update(_module_file(m).read_bytes())
+        h.update(f.read_bytes())
     return h.hexdigest()[:20]
 
 
