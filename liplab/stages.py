@@ -78,6 +78,7 @@ class StageReport:
     rows: list[TakeRow] = field(default_factory=list)
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
+    unit: str = "take"          # what a row is: a take, or a subject (synth) or a report (evaluate)
 
     @property
     def written(self) -> list[TakeRow]:
@@ -97,7 +98,8 @@ class StageReport:
 
     def summary(self) -> str:
         """One line: what was written, skipped and failed, and how long it took."""
-        parts = [f"{len(self.written)} take(s) written ({self.frames} frames)"]
+        parts = [f"{len(self.written)} take(s) written ({self.frames} frames)" if self.unit == "take" else
+                 f"{len(self.written)} {self.unit}(s) written"]
         if self.skipped:
             why = sorted({r.detail for r in self.skipped if r.detail})
             parts.append(f"{len(self.skipped)} skipped" + (f" ({'; '.join(why)})" if why else ""))
@@ -146,7 +148,8 @@ def run_synth(dataset, selection: Selection | None = None, *, executor=None, ove
         prov = generate(recipe, dataset, profile=profile, overwrite=overwrite, subjects=sel.subject_list,
                         executor=executor)
     rows = [TakeRow(s, "*", "written") for s in prov.get("subjects", {})]
-    return StageReport("synth", rows, t.seconds, info={"frames": prov.get("frames", 0), "provenance": prov})
+    return StageReport("synth", rows, t.seconds, info={"frames": prov.get("frames", 0), "provenance": prov},
+                       unit="subject")
 
 
 def run_inpaint(dataset, selection: Selection | None = None, *, executor=None, overwrite: bool = False,
@@ -318,7 +321,7 @@ def run_evaluate(dataset, selection: Selection | None = None, *, executor=None, 
                 rows.append(TakeRow("*", n, "written", 0, time.perf_counter() - t0, detail=str(path)))
             except ProtocolSkipped as why:
                 rows.append(TakeRow("*", n, "skipped", 0, time.perf_counter() - t0, detail=f"{n}: skipped ({why})"))
-    return StageReport("evaluate", rows, t.seconds, info={"reports": str(reports)})
+    return StageReport("evaluate", rows, t.seconds, info={"reports": str(reports)}, unit="report")
 
 
 STAGES = {"synth": run_synth, "inpaint": run_inpaint, "contours train": run_contours_train,
