@@ -6,10 +6,41 @@
 * :mod:`liplab.correction.stage` — `liplab train` and `liplab correct`.
 """
 
-from liplab.correction.correspond import correspond_subject, reference_landmarks  # noqa: F401
-from liplab.correction.data import (MONO, SubjectContext, TakeData, canonical_tracker, canonical_truth,  # noqa: F401
-                                    collect, face_mask, load_face_model, load_subject_context, neutral_shape,
-                                    read_contour_maps, stable_vertices, take_data, tracker_identity, truth_world)
-from liplab.correction.model import MODEL_KIND, CorrectionModel, FeatureExtractor, LayerSearchCV  # noqa: F401
-from liplab.correction.stage import (correct, correct_take, correct_take_task, corrected_meshes,  # noqa: F401
-                                     make_reconstructor, train, write_corrected)
+import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # what the lazy names below resolve to, for type checkers and the code keys' import closure
+    from liplab.correction.correspond import correspond_subject, reference_landmarks  # noqa: F401
+    from liplab.correction.data import (MONO, SubjectContext, TakeData, canonical_tracker,  # noqa: F401
+                                        canonical_truth, collect, face_mask, load_face_model,
+                                        load_subject_context, neutral_shape, read_contour_maps, stable_vertices,
+                                        take_data, tracker_identity, truth_world)
+    from liplab.correction.model import MODEL_KIND, CorrectionModel, FeatureExtractor, LayerSearchCV  # noqa: F401
+    from liplab.correction.stage import (correct, correct_take, correct_take_task, corrected_meshes,  # noqa: F401
+                                         make_reconstructor, train, write_corrected)
+
+# Lazy (PEP 562): `liplab --help` and the light commands read help texts from submodules
+# (e.g. ``liplab.correction.temporal``) without paying for scikit-learn and the solvers.
+_EXPORTS = {
+    "correspond": ("correspond_subject", "reference_landmarks"),
+    "data": ("MONO", "SubjectContext", "TakeData", "canonical_tracker", "canonical_truth", "collect", "face_mask",
+             "load_face_model", "load_subject_context", "neutral_shape", "read_contour_maps", "stable_vertices",
+             "take_data", "tracker_identity", "truth_world"),
+    "model": ("MODEL_KIND", "CorrectionModel", "FeatureExtractor", "LayerSearchCV"),
+    "stage": ("correct", "correct_take", "correct_take_task", "corrected_meshes", "make_reconstructor", "train",
+              "write_corrected"),
+}
+_HOME = {name: mod for mod, names in _EXPORTS.items() for name in names}
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name):
+    if name in _HOME:
+        value = getattr(importlib.import_module(f"liplab.correction.{_HOME[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'liplab.correction' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_HOME))

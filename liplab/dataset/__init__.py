@@ -10,9 +10,29 @@ Meshes are selected by a ``which`` string (see :data:`MESH_PATHS`). Frames are
 0-based everywhere in the API; frame i is USD time code ``take.start + i``.
 """
 
-from liplab.dataset.dataset import Dataset
-from liplab.dataset.meshio import natural_key
-from liplab.dataset.subject import Subject
-from liplab.dataset.take import ASSET_KINDS, MESH_PATHS, Take, mesh_path
+import importlib
+from typing import TYPE_CHECKING
 
+if TYPE_CHECKING:  # what the lazy names below resolve to, for type checkers and the code keys' import closure
+    from liplab.dataset.dataset import Dataset  # noqa: F401
+    from liplab.dataset.meshio import natural_key  # noqa: F401
+    from liplab.dataset.subject import Subject  # noqa: F401
+    from liplab.dataset.take import ASSET_KINDS, MESH_PATHS, Take, mesh_path  # noqa: F401
+
+# Lazy (PEP 562): light modules of the package (the manifest's format text, selection helpers) are
+# imported by the CLI's parser without loading OpenUSD.
+_HOME = {"Dataset": "dataset", "natural_key": "meshio", "Subject": "subject", "ASSET_KINDS": "take",
+         "MESH_PATHS": "take", "Take": "take", "mesh_path": "take"}
 __all__ = ["ASSET_KINDS", "MESH_PATHS", "Dataset", "Subject", "Take", "mesh_path", "natural_key"]
+
+
+def __getattr__(name):
+    if name in _HOME:
+        value = getattr(importlib.import_module(f"liplab.dataset.{_HOME[name]}"), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'liplab.dataset' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_HOME))
