@@ -1,10 +1,16 @@
 """Dense tracker↔HQ correspondence of a subject (paper §4.1): the stage `liplab correspond`.
 
-The tracked reference frame is registered onto the HQ reference capture
-(:func:`liplab.geometry.register`) from landmarks triangulated in the reference capture's studio
-views, dense closest points and the two lip lines both meshes show (the vermilion border and the
-inner lip edge, :mod:`liplab.geometry.lip_lines`); the embedding of every tracker vertex on the HQ
-surface is stored in the subject layer.
+Two registrations of the tracker onto the HQ reference capture, both from landmarks triangulated in
+the reference capture's studio views (or given with the reference):
+
+* ``model`` (default): the tracker's own linear model fitted to the HQ surface
+  (:mod:`liplab.correction.model_registration`): identity, expression and pose, so the vertices keep
+  their semantic places instead of sliding along the lips;
+* ``nonrigid`` (the paper's): the tracked reference frame deformed onto the HQ surface
+  (:func:`liplab.geometry.register`) by dense closest points and the two lip lines both meshes show
+  (the vermilion border and the inner lip edge, :mod:`liplab.geometry.lip_lines`).
+
+The embedding of every tracker vertex on the HQ surface is stored in the subject layer.
 """
 
 from __future__ import annotations
@@ -25,18 +31,23 @@ REGISTRATION_STIFFNESS = (10.0, 3.0, 1.0)
 REGISTRATION_LANDMARK_WEIGHT = 10.0
 #: weights of the lip lines (per line point, relative to one dense closest-point constraint)
 LIP_LINE_WEIGHTS = {"vermilion": 10.0, "inner": 5.0}
+REGISTRATION_METHODS = ("model", "nonrigid")
 
 
-def correspond_subject(subject, model: FaceModel, *, overwrite: bool = False,
+def correspond_subject(subject, model: FaceModel, *, overwrite: bool = False, method: str = "model",
                        stiffness=REGISTRATION_STIFFNESS, landmark_weight: float = REGISTRATION_LANDMARK_WEIGHT,
                        lip_lines: dict | None = LIP_LINE_WEIGHTS) -> dict:
-    """§4.1: register the tracked reference frame onto the HQ reference capture; store the embedding.
+    """§4.1: register the tracker onto the HQ reference capture; store the embedding.
 
     Landmarks: the tracker's 68 landmark points on its tracked reference mesh and the 68
     landmarks of the subject's reference capture (back-projected detections on the HQ mesh).
+    ``method``: ``model`` or ``nonrigid`` (see the module docstring); ``stiffness``,
+    ``landmark_weight`` and ``lip_lines`` are settings of ``nonrigid``.
     """
     from liplab.geometry import register, resample
 
+    if method not in REGISTRATION_METHODS:
+        raise InputError(f"unknown registration method {method!r} (use {' or '.join(REGISTRATION_METHODS)})")
     if "correspondence" in subject.array_groups() and not overwrite:
         raise InputError(f"subject {subject.name} already has a correspondence (use --overwrite to recompute)")
     if not subject.has_reference():
@@ -56,12 +67,17 @@ def correspond_subject(subject, model: FaceModel, *, overwrite: bool = False,
     src = C_ref[0]
     hq_faces = ref["faces"].astype(np.int64)
     lm3 = np.asarray(lm3, np.float64)
-    curves = []
-    if lip_lines:
-        curves, lines_info = _lip_line_constraints(take, model, src, H_ref, hq_faces, lm3, lip_lines)
-        lm_info.update(lines_info)
-    reg = register(src, model.faces, H_ref, hq_faces, model.landmarks(src), lm3, stiffness=stiffness,
-                   landmark_weight=landmark_weight, curves=curves)
+    if method == "model":
+        reg = _model_fit(subject, take, model, H_ref, hq_faces, lm3)
+        lm_info["method"] = "model fit"
+    else:
+        curves = []
+        if lip_lines:
+            curves, lines_info = _lip_line_constraints(take, model, src, H_ref, hq_faces, lm3, lip_lines)
+            lm_info.update(lines_info)
+        reg = register(src, model.faces, H_ref, hq_faces, model.landmarks(src), lm3, stiffness=stiffness,
+                       landmark_weight=landmark_weight, curves=curves)
+        lm_info["method"] = "non-rigid ICP"
     s, R, t = reg.similarity
     M = np.eye(4)
     M[:3, :3] = s * R
@@ -73,6 +89,20 @@ def correspond_subject(subject, model: FaceModel, *, overwrite: bool = False,
     info = {"landmark_error_cm": float(np.mean(reg.landmark_error)), "distance_cm": float(np.mean(reg.distance)),
             "dense_constraints": int(reg.n_constraints), **lm_info}
     return info
+
+
+def _model_fit(subject, take, model: FaceModel, H_ref, hq_faces, lm3):
+    """The tracker's model fitted to the HQ reference, started from its fit of the reference frame
+    (a :class:`~liplab.correction.model_registration.ModelFit`: the same fields as a registration)."""
+    from liplab.correction.data import tracker_identity
+    from liplab.correction.model_registration import fit_model_to_surface
+
+    alpha, _ = tracker_identity(subject)
+    try:
+        w0 = take.read_frame_data("Tracker/Coarse", "weights")[0].astype(np.float64)
+    except InputError:      # a take adopted without weights: start from the neutral expression
+        w0 = np.zeros(model.n_blendshapes)
+    return fit_model_to_surface(model, H_ref, hq_faces, lm3, alpha0=alpha, weights0=w0)
 
 
 def _lip_line_constraints(take, model: FaceModel, src, H_ref, hq_faces, lm3, weights: dict):

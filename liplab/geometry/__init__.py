@@ -27,7 +27,7 @@ from liplab.geometry.mesh import (
     boundary_loops, boundary_vertices, check_mesh, connected_components, edges, face_areas, face_normals,
     mean_edge_length, vertex_adjacency, vertex_normals,
 )
-from liplab.geometry.registration import Embedding, Registration, closest_points, register, resample
+from liplab.geometry.registration import Embedding, Registration, SurfaceQuery, closest_points, register, resample
 from liplab.geometry.rigid import (
     apply_pose, apply_transform, from_pose_matrix, invert_pose, rigid_transform, similarity_transform,
     to_pose_matrix,
@@ -42,7 +42,7 @@ __all__ = [
     "mass_matrix", "dilate_faces", "dilate_vertices", "erode_vertices", "faces_from_vertices", "mask_boundary",
     "vertices_from_faces", "boundary_loops", "boundary_vertices", "check_mesh", "connected_components", "edges",
     "face_areas", "face_normals", "mean_edge_length", "vertex_adjacency", "vertex_normals", "Embedding",
-    "Registration", "closest_points", "register", "resample", "apply_pose", "apply_transform",
+    "Registration", "SurfaceQuery", "closest_points", "register", "resample", "apply_pose", "apply_transform",
     "from_pose_matrix", "invert_pose", "rigid_transform", "similarity_transform", "to_pose_matrix",
     "Reconstructor", "correction_layer",
 ]

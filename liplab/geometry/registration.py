@@ -166,13 +166,25 @@ class _Scene:
         return tri, bary, pts, np.linalg.norm(P - pts, axis=1)
 
 
+class SurfaceQuery:
+    """:func:`closest_points` on one mesh ``(V, F)``, built once for many queries (e.g. ICP rounds).
+
+    ``SurfaceQuery(V, F)(P)`` -> ``(Embedding, points (N, 3), distance (N,) cm)``.
+    """
+
+    def __init__(self, V, F):
+        V = as_vertices(V, name="mesh", batched=False)
+        self._scene = _Scene(V, as_faces(F, name="mesh", n=len(V)))
+
+    def __call__(self, P):
+        P = as_vertices(P, name="query points", batched=False)
+        tri, bary, pts, dist = self._scene.query(P)
+        return Embedding(tri, bary), pts, dist
+
+
 def closest_points(V, F, P):
     """Closest points on mesh ``(V, F)`` to query points ``P (N, 3)``: ``(Embedding, points, distance)``."""
-    V = as_vertices(V, name="mesh", batched=False)
-    F = as_faces(F, name="mesh", n=len(V))
-    P = as_vertices(P, name="query points", batched=False)
-    tri, bary, pts, dist = _Scene(V, F).query(P)
-    return Embedding(tri, bary), pts, dist
+    return SurfaceQuery(V, F)(P)
 
 
 def resample(target_frames, target_F, embedding: Embedding) -> np.ndarray:
