@@ -262,8 +262,19 @@ def write_readme(reports: Path, runner: StageRunner, dataset: Path, wall: float,
     for k, v in runner.seconds.items():
         gib = runner.peak_bytes.get(k, 0) / 2 ** 30
         lines.append(f"| {k} | {v:.0f} | {gib:.2f} | {'cached (from an earlier run)' if runner.cached.get(k) else ''} |")
-    lines += [f"| total (this run) | {wall:.0f} | {max(runner.peak_bytes.values(), default=0) / 2 ** 30:.2f} | |", ""]
+    ran = sum(v for k, v in runner.seconds.items() if not runner.cached.get(k))
+    lines += [f"| between stages (process start, imports, cluster start, cache keys, dataset opens) | "
+              f"{wall - ran:.0f} | | |",
+              f"| total (this run, from process start) | {wall:.0f} | "
+              f"{max(runner.peak_bytes.values(), default=0) / 2 ** 30:.2f} | |", ""]
     return atomic_write_text(reports / "README.md", "\n".join(lines))
+
+
+def _process_age() -> float:
+    """Seconds since this process started (interpreter start-up and imports count as overhead)."""
+    import psutil
+
+    return max(0.0, time.time() - psutil.Process().create_time())
 
 
 def reproduce(*, dataset: Path | None = None, profile: str = "default", reports: Path = Path("reports"),
@@ -271,7 +282,7 @@ def reproduce(*, dataset: Path | None = None, profile: str = "default", reports:
     """Run every stage (cached ones are skipped) with one executor for all the parallel stages."""
     from liplab.parallel import Executor
 
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - _process_age()
     generate = dataset is None
     dataset = Path(dataset or Path("datasets") / profile).absolute()
     reports = Path(reports).absolute()

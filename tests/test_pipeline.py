@@ -91,3 +91,15 @@ def test_non_editable_install_runs_the_quick_job(tmp_path):
     subprocess.run([str(venv / "bin" / "liplab"), "reproduce", "--profile", "quick"], cwd=work, env=env, check=True,
                    capture_output=True, text=True, timeout=1800)
     assert (work / "reports" / "quick" / "table1.md").is_file()
+
+
+def test_readme_reports_the_time_between_stages(tmp_path):
+    """The overhead row is the wall time minus the stages that ran in this run (cached ones excluded)."""
+    runner = pipeline.StageRunner(tmp_path / "markers")
+    runner.seconds.update({"synth": 100.0, "inpaint": 10.0})
+    runner.cached.update({"synth": True, "inpaint": False})
+    runner.peak_bytes.update({"synth": 2 ** 30, "inpaint": 2 ** 30})
+    text = pipeline.write_readme(tmp_path, runner, tmp_path / "ds", 14.4, "quick").read_text()
+    assert "| between stages (process start, imports, cluster start, cache keys, dataset opens) | 4 |" in text
+    assert "| total (this run, from process start) | 14 | 1.00 | |" in text
+    assert "| synth | 100 | 1.00 | cached (from an earlier run) |" in text
