@@ -11,9 +11,11 @@ DESCRIPTION = """Import your capture data into a liplab dataset (OpenUSD), or ex
 
   liplab convert meshes   DIR        --dataset D --subject S --take T --as GroundTruth|Coarse
   liplab convert images   DIR|VIDEO  --dataset D --subject S --take T --camera NAME
+  liplab convert images   DIR/       --dataset D --subject S --take T     (DIR/<camera>/: every camera)
   liplab convert cameras  FILE.json|yaml|xml --dataset D --subject S --take T
   liplab convert npz      FILE.npz   --dataset D --subject S --take T --as GroundTruth|Coarse
   liplab convert landmarks FILE.csv|DIR.pts|FILE.npz --dataset D --subject S --take T --camera NAME
+  liplab convert landmarks DIR/      --dataset D --subject S --take T     (DIR/<camera>.csv: every camera)
   liplab convert labels   FILE.json  --dataset D --subject S --take T
   liplab convert reference MESH --landmarks FILE --dataset D --subject S
   liplab convert tracker-model NEUTRAL --blendshapes DIR|NPZ --landmarks FILE --dataset D
@@ -110,15 +112,26 @@ coordinates (vt) are kept.
     _take_options(m)
     _role_options(m)
 
-    i = sub.add_parser("images", help="a folder of images or a video file -> a camera's frames in a take",
+    i = sub.add_parser("images", help="a folder of images or a video file -> a camera's frames in a take "
+                                      "(or a folder of camera folders -> every camera's)",
                        formatter_class=fmt, description="""Import the frames of one camera from a folder of images
-(natural sort of the names) or a video file (decoded with OpenCV). Frames are
-stored as PNG under <subject>/frames/<camera>/<take>/ and referenced per frame
-from the take.
+(natural sort of the names) or a video file (decoded with OpenCV), named by
+--camera. Frames are stored as PNG under <subject>/frames/<camera>/<take>/ and
+referenced per frame from the take.
 
-  liplab convert images video/take1.mp4 --dataset mydata --subject A --take take1 --camera mono --add""")
-    i.add_argument("source", type=Path, help="folder of images, or a video file")
-    i.add_argument("--camera", required=True, help="camera name, e.g. mono or cam0")
+Without --camera, SOURCE is a folder of one sub-folder of images per camera,
+each named after its camera (frames/mono/*.png, frames/cam0/*.png, ...): every
+camera is imported in one go, the same as one import per camera. All cameras
+must have the same number of images (and that of the take); everything is
+checked before the take is written, and a refused camera writes nothing.
+
+  liplab convert images video/take1.mp4 --dataset mydata --subject A --take take1 --camera mono --add
+  liplab convert images capture/take1/frames/ --dataset mydata --subject A --take take1 --add""")
+    i.add_argument("source", type=Path, help="folder of images, a video file, or (without --camera) a folder of "
+                                            "one image folder per camera")
+    i.add_argument("--camera", default=None,
+                   help="camera name, e.g. mono or cam0; required for a video or a folder of images, left out for "
+                        "a folder of camera folders (each sub-folder's name is its camera)")
     i.add_argument("--kind", choices=["frame", "frameInpainted"], default="frame",
                    help="store as the camera's frames (default) or its inpainted frames")
     i.add_argument("--tattooed", action="store_true",
@@ -207,14 +220,23 @@ Formats (--format, default from the name):
           }
   npz   'landmarks' (frames, 68, 2), optional 'confidence' (frames,) or (frames, 68)
 
+Several cameras at once: without --camera, SOURCE may be a folder of one CSV
+per camera, named after it (landmarks/mono.csv, landmarks/cam0.csv, ...); every
+file is read and checked before the take is written once (all or nothing), the
+same as one import per camera.
+
 Pixel centres: opencv (first pixel's centre at 0; OpenFace, dlib; default for
 csv and npz), one-based (at 1; MATLAB, the 300-W .pts; default for pts) or
 liplab (at 0.5, as stored). Points must lie inside the image, give or take 5%
 of its size (--outside nan drops the ones farther out). Missing points are NaN.
 
-  liplab convert landmarks openface/take1.csv --dataset mydata --subject A --take take1 --camera mono""")
-    lm.add_argument("source", type=Path, help=".csv file, folder of .pts files, or .npz file")
-    lm.add_argument("--camera", default="mono", help="camera the landmarks were detected in (default: mono)")
+  liplab convert landmarks openface/take1.csv --dataset mydata --subject A --take take1 --camera mono
+  liplab convert landmarks capture/take1/landmarks/ --dataset mydata --subject A --take take1""")
+    lm.add_argument("source", type=Path, help=".csv file, folder of .pts files, .npz file, or (without --camera) a "
+                                             "folder of one <camera>.csv per camera")
+    lm.add_argument("--camera", default=None,
+                    help="camera the landmarks were detected in (default: mono; left out for a folder of "
+                         "<camera>.csv files: each file's name is its camera)")
     lm.add_argument("--format", choices=("csv", "pts", "npz"), default=None, help="default: from the file name")
     lm.add_argument("--pixel-centre", choices=("opencv", "one-based", "liplab"), default=None,
                     help="pixel centre convention of the file (default: opencv for csv/npz, one-based for pts)")

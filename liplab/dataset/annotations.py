@@ -222,16 +222,92 @@ def read_npz(path: Path, min_confidence: float) -> tuple[np.ndarray, int]:
 
 
 # ---------------------------------------------------------------------- convert landmarks
-def convert_landmarks(source, *, dataset, subject: str, take: str, camera: str = "mono", fmt: str | None = None,
+def landmark_files(source: Path, camera: str | None) -> list[tuple[str, Path]] | None:
+    """Without ``camera``, a folder of ``<camera>.csv`` files (one per camera of the take) as (camera, file)
+    pairs; None when ``source`` is one camera's landmarks (a file, or a folder of .pts files). InputError for
+    a folder that is neither, or both, and for ``camera`` given with a folder of CSV files."""
+    from liplab.dataset.meshio import natural_key
+
+    if not source.is_dir():
+        return None
+    entries = [p for p in source.iterdir() if not p.name.startswith(".")]
+    csvs = sorted((p for p in entries if p.is_file() and p.suffix.lower() == ".csv"), key=lambda p: natural_key(p.name))
+    pts = [p for p in entries if p.is_file() and p.suffix.lower() == ".pts"]
+    if not csvs and not pts:
+        raise InputError(f"no landmark files in {source}: give a folder of one <camera>.csv per camera, a folder of "
+                         f"one camera's .pts files (one per frame), or a .csv/.npz file")
+    if not csvs:
+        return None  # a folder of one camera's .pts files
+    names = ", ".join(p.name for p in csvs[:6]) + (f" and {len(csvs) - 6} more" if len(csvs) > 6 else "")
+    if pts:
+        raise InputError(f"{source} holds both .pts files and .csv files ({names}): give a folder of one camera's "
+                         f".pts files, or a folder of one <camera>.csv per camera")
+    if camera is not None:
+        raise InputError(f"{source} holds one <camera>.csv per camera ({names}): leave out --camera to import them "
+                         f"all, or give one camera's file (e.g. {csvs[0]})")
+    return [(p.stem, p) for p in csvs]
+
+
+def _read_landmarks(t, source: Path, camera: str, fmt: str, pixel_centre: str, min_confidence: float, outside: str,
+                    overwrite: bool) -> tuple[np.ndarray, dict]:
+    """The (F, 68, 2) float32 landmarks of ``camera`` from ``source``, checked against take ``t`` (nothing
+    written), and what the summary says about them."""
+    W, H = _camera_size(t, camera)
+    prim = f"Capture/Cameras/{camera}"
+    if "landmarks" in t.frame_data(prim) and not overwrite:
+        raise InputError(f"take {t.name} already has landmarks for camera {camera} (use --overwrite to replace them)")
+    if fmt == "csv":
+        lm, dropped = read_csv(source, min_confidence)
+    elif fmt == "npz":
+        lm, dropped = read_npz(source, min_confidence)
+    else:
+        if not source.is_dir():
+            raise InputError(f"{source}: .pts landmarks come as a folder of files, one per frame")
+        lm, dropped = read_pts_folder(source), 0
+    F = t.num_frames
+    if len(lm) != F:
+        raise InputError(f"{source} has landmarks for {len(lm)} frames but take {t.name} has {F}; one row (file) per "
+                         f"frame")
+    lm = lm + PIXEL_CENTRES[pixel_centre]
+    # A detector may place a point a little past the border (an eyebrow at the top of a tight frame);
+    # points farther out than OUTSIDE_TOLERANCE of the image mean another image size or camera.
+    # --outside keep: a face partly out of the frame, whose detector extrapolates the hidden points; still
+    # refused past KEEP_TOLERANCE (another image size)
+    tol = KEEP_TOLERANCE if outside == "keep" else OUTSIDE_TOLERANCE
+    mx, my = tol * W, tol * H
+    out = ~((lm[..., 0] >= -mx) & (lm[..., 0] <= W + mx) & (lm[..., 1] >= -my) & (lm[..., 1] <= H + my)) \
+        & np.isfinite(lm).all(-1)
+    if out.any():
+        f, i = (int(v) for v in np.argwhere(out)[0])
+        if outside in ("error", "keep"):
+            raise InputError(f"{source}: frame {f} landmark {i} at ({lm[f, i, 0]:.1f}, {lm[f, i, 1]:.1f}) px lies outside "
+                             f"the {W}x{H} image of camera {camera} ({int(out.sum())} such points; wrong camera, image "
+                             f"size or --pixel-centre? --outside nan drops them)")
+        lm[out] = np.nan
+    lm[~np.isfinite(lm).all(-1)] = np.nan
+    return lm.astype(np.float32), dict(W=W, H=H, F=F, dropped=dropped, outside=int(out.sum()),
+                                       empty=int(np.isnan(lm).all(axis=(1, 2)).sum()))
+
+
+def convert_landmarks(source, *, dataset, subject: str, take: str, camera: str | None = None, fmt: str | None = None,
                       pixel_centre: str | None = None, min_confidence: float = 0.5, outside: str = "error",
                       overwrite: bool = False):
-    """2D landmarks of every frame of a take's camera -> ``Capture/Cameras/<cam>`` ``landmarks``."""
+    """2D landmarks of every frame of a take's camera -> ``Capture/Cameras/<cam>`` ``landmarks``
+    (``camera`` None: ``mono``); or, with ``camera`` None and a folder of ``<camera>.csv`` files, every
+    camera's at once (:func:`landmark_files`; all checked first, one take save: all or nothing)."""
     from liplab.dataset.convert import Summary, writing_take
 
     source = Path(source)
     if not source.exists():
         raise InputError(f"landmark file or folder not found: {source}")
-    fmt = _format_of(source, fmt)
+    files = landmark_files(source, camera)
+    if files is not None:
+        if fmt not in (None, "csv"):
+            raise InputError(f"{source} is a folder of <camera>.csv files; --format {fmt} does not apply")
+        fmt = "csv"
+    else:
+        fmt = _format_of(source, fmt)
+        files = [(camera or "mono", source)]
     if pixel_centre is None:
         pixel_centre = "one-based" if fmt == "pts" else "opencv"
     if pixel_centre not in PIXEL_CENTRES:
@@ -242,49 +318,21 @@ def convert_landmarks(source, *, dataset, subject: str, take: str, camera: str =
         raise InputError("--min-confidence must be a number")
     with writing_take(dataset, subject, take):
         t = _open_take(dataset, subject, take)
-        W, H = _camera_size(t, camera)
-        prim = f"Capture/Cameras/{camera}"
-        if "landmarks" in t.frame_data(prim) and not overwrite:
-            raise InputError(f"take {take} already has landmarks for camera {camera} (use --overwrite to replace them)")
-        if fmt == "csv":
-            lm, dropped = read_csv(source, min_confidence)
-        elif fmt == "npz":
-            lm, dropped = read_npz(source, min_confidence)
-        else:
-            if not source.is_dir():
-                raise InputError(f"{source}: .pts landmarks come as a folder of files, one per frame")
-            lm, dropped = read_pts_folder(source), 0
-        F = t.num_frames
-        if len(lm) != F:
-            raise InputError(f"{source} has landmarks for {len(lm)} frames but take {take} has {F}; one row (file) per "
-                             f"frame")
-        lm = lm + PIXEL_CENTRES[pixel_centre]
-        # A detector may place a point a little past the border (an eyebrow at the top of a tight frame);
-        # points farther out than OUTSIDE_TOLERANCE of the image mean another image size or camera.
-        # --outside keep: a face partly out of the frame, whose detector extrapolates the hidden points; still
-        # refused past KEEP_TOLERANCE (another image size)
-        tol = KEEP_TOLERANCE if outside == "keep" else OUTSIDE_TOLERANCE
-        mx, my = tol * W, tol * H
-        out = ~((lm[..., 0] >= -mx) & (lm[..., 0] <= W + mx) & (lm[..., 1] >= -my) & (lm[..., 1] <= H + my)) \
-            & np.isfinite(lm).all(-1)
-        if out.any():
-            f, i = (int(v) for v in np.argwhere(out)[0])
-            if outside in ("error", "keep"):
-                raise InputError(f"{source}: frame {f} landmark {i} at ({lm[f, i, 0]:.1f}, {lm[f, i, 1]:.1f}) px lies outside "
-                                 f"the {W}x{H} image of camera {camera} ({int(out.sum())} such points; wrong camera, image "
-                                 f"size or --pixel-centre? --outside nan drops them)")
-            lm[out] = np.nan
-        lm[~np.isfinite(lm).all(-1)] = np.nan
-        t.write_frame_data(prim, "landmarks", lm.astype(np.float32), allow_nan=True)
+        read = [(cam, src, *_read_landmarks(t, src, cam, fmt, pixel_centre, min_confidence, outside, overwrite))
+                for cam, src in files]
+        for cam, _, lm, _ in read:
+            t.write_frame_data(f"Capture/Cameras/{cam}", "landmarks", lm, allow_nan=True)
         t.save()
-    empty = int(np.isnan(lm).all(axis=(1, 2)).sum())
     s = Summary(t.path)
     shift = PIXEL_CENTRES[pixel_centre]
-    s.add(f"wrote {N} landmarks x {F} frames of camera {camera} ({W}x{H}) from {source} into {t.path} "
-          f"/Take/{prim}.liplab:landmarks (pixel centres {pixel_centre}" + (f", {shift:+g} px" if shift else "") + ")")
-    if empty or out.any():
-        s.add(f"{empty} frame(s) without landmarks ({dropped} below --min-confidence {min_confidence:g} or failed)"
-              + (f", {int(out.sum())} point(s) outside the image dropped" if out.any() else ""))
+    for cam, src, lm, info in read:
+        s.add(f"wrote {N} landmarks x {info['F']} frames of camera {cam} ({info['W']}x{info['H']}) from {src} into "
+              f"{t.path} /Take/Capture/Cameras/{cam}.liplab:landmarks (pixel centres {pixel_centre}"
+              + (f", {shift:+g} px" if shift else "") + ")")
+        if info["empty"] or info["outside"]:
+            s.add(f"{info['empty']} frame(s) without landmarks ({info['dropped']} below --min-confidence "
+                  f"{min_confidence:g} or failed)"
+                  + (f", {info['outside']} point(s) outside the image dropped" if info["outside"] else ""))
     return s
 
 

@@ -46,30 +46,47 @@ def staging(take, cam: str, kind: str):
 
 
 def install(take, cam: str, kind: str, folder: Path, names: list[str], *, before_save=None) -> tuple[Path, list[Path]]:
-    """Make the files ``names`` of the staging ``folder`` the take's ``kind`` assets of ``cam``.
+    """Make the files ``names`` of the staging ``folder`` the take's ``kind`` assets of ``cam``
+    (:func:`install_many` of one camera). Returns (the new folder, the folders removed)."""
+    outs, removed = install_many(take, kind, [(cam, folder, names)], before_save=before_save)
+    return outs[0], removed
+
+
+def install_many(take, kind: str, staged: list[tuple[str, Path, list[str]]], *,
+                 before_save=None) -> tuple[list[Path], list[Path]]:
+    """Make the staged files the take's ``kind`` assets of several cameras at once: ``staged`` lists
+    (camera, staging folder, file names); one take save switches every camera (all or nothing).
 
     Under the take's writer lock and the subject folder's lock (cleanups of orphaned folders hold the
-    latter, so they never see the new folder before the take that references it): the staging folder is
+    latter, so they never see a new folder before the take that references it): each staging folder is
     renamed to a fresh folder, the asset paths are written, ``before_save(take)`` may add more, and the
-    take is saved. Then the folders of ``cam``/``kind`` no take references any more are removed.
-    Returns (the new folder, the folders removed).
+    take is saved. Then the folders of these cameras' ``kind`` assets no take references any more are
+    removed. Returns (the new folders in the order of ``staged``, the folders removed).
     """
     old = set()
-    if kind in take.asset_kinds(cam):
-        with contextlib.suppress(Exception):
-            old = {p.parent for p in take.assets(cam, kind)}
+    for cam, _, _ in staged:
+        if kind in take.asset_kinds(cam):
+            with contextlib.suppress(Exception):
+                old |= {p.parent for p in take.assets(cam, kind)}
+    outs: list[Path] = []
     with take_lock(take.path), path_lock(take.path.parent):
-        out = fresh_dir(take.default_asset_dir(cam, kind))
-        take.write_assets(cam, kind, [out / n for n in names])
+        for cam, _, names in staged:
+            out = fresh_dir(take.default_asset_dir(cam, kind))
+            take.write_assets(cam, kind, [out / n for n in names])
+            outs.append(out)
         if before_save is not None:
             before_save(take)
-        os.replace(folder, out)
+        moved = []
         try:
+            for (_, folder, _), out in zip(staged, outs):
+                os.replace(folder, out)
+                moved.append(out)
             take.save()
         except BaseException:
-            shutil.rmtree(out, ignore_errors=True)  # ours, and the take was not switched to it
+            for out in moved:
+                shutil.rmtree(out, ignore_errors=True)  # ours, and the take was not switched to it
             raise
-    return out, remove_unreferenced(old, take)
+    return outs, remove_unreferenced(old, take)
 
 
 def remove_unreferenced(old_dirs: set[Path], take) -> list[Path]:

@@ -335,58 +335,115 @@ def list_images(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
+def camera_folders(source: Path, camera: str | None) -> list[tuple[str, Path]]:
+    """The (camera, images) pairs an image import reads: ``source`` itself for ``camera`` (a video or a
+    folder of images), or, without ``camera``, every sub-folder of ``source`` (one per camera, named
+    after it: ``frames/<camera>/*.png``). InputError for a folder that is neither, or both."""
+    from liplab.dataset.images import IMAGE_SUFFIXES
+
+    if source.is_file():
+        if camera is None:
+            raise InputError(f"{source} is a video: give --camera NAME (the camera that filmed it)")
+        return [(camera, source)]
+    entries = [p for p in source.iterdir() if not p.name.startswith(".")]
+    images = [p for p in entries if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    dirs = sorted((p for p in entries if p.is_dir()), key=lambda p: natural_key(p.name))
+    if camera is not None:
+        if images or not dirs:
+            return [(camera, source)]  # a folder of images (any sub-folders are not frames)
+        raise InputError(f"{source} holds one sub-folder per camera ({_names(dirs)}): leave out --camera to import "
+                         f"them all, or give one camera's folder (e.g. {dirs[0]})")
+    if images and dirs:
+        raise InputError(f"{source} holds both image files and sub-folders ({_names(dirs)}): give a folder of one "
+                         f"camera's images with --camera, or a folder of one sub-folder of images per camera")
+    if images:
+        raise InputError(f"{source} is a folder of images: give --camera NAME (or a folder of one sub-folder per "
+                         f"camera, each named after its camera)")
+    if not dirs:
+        raise InputError(f"no image files ({', '.join(IMAGE_SUFFIXES)}) or camera sub-folders in {source}")
+    return [(d.name, d) for d in dirs]
+
+
+def _names(paths, n: int = 6) -> str:
+    names = [p.name for p in paths]
+    return ", ".join(names[:n]) + (f" and {len(names) - n} more" if len(names) > n else "")
+
+
 @_one_writer
-def convert_images(source: str | os.PathLike, *, camera: str, dataset, subject: str, take: str,
+def convert_images(source: str | os.PathLike, *, camera: str | None, dataset, subject: str, take: str,
                    kind: str = "frame", fps: float | None = None, start: int | None = None, add: bool = False,
                    overwrite: bool = False, tattooed: bool = False) -> Summary:
-    """A folder of images or a video file -> per-frame ``kind`` assets of ``camera`` in a take.
+    """A folder of images or a video file -> per-frame ``kind`` assets of ``camera`` in a take; or, with
+    ``camera`` None, a folder of one sub-folder of images per camera -> every camera at once
+    (:func:`camera_folders`; the same take and frames as one import per camera).
 
     Frames are stored as PNG in a fresh folder ``<subject>/frames/<camera>/<take>[-N]``; PNG inputs are
-    copied byte for byte once decoded and checked. They are imported into a staging folder and switched
-    to with the take as one unit (:mod:`liplab.dataset.assets`): a kill leaves the take and its old
-    frames as they were, and only debris that the next import of the take (or ``liplab validate --fix``)
-    removes.
+    copied byte for byte once decoded and checked. They are imported into staging folders and switched
+    to with the take as one unit (:mod:`liplab.dataset.assets`), all cameras in one take save: a refused
+    camera or a kill leaves the take and its old frames as they were, and only debris that the next
+    import of the take (or ``liplab validate --fix``) removes.
     """
     from liplab.dataset._layer import check_identifier
 
-    check_identifier(camera, "camera name")
+    if camera is not None:
+        check_identifier(camera, "camera name")
     if kind not in ("frame", "frameInpainted"):
         raise InputError(f"images can be imported as 'frame' or 'frameInpainted', not {kind!r}")
     source = Path(source)
     if not source.exists():
         raise InputError(f"image folder or video not found: {source}")
+    sources = camera_folders(source, camera)
+    for cam, _ in sources:
+        check_identifier(cam, "camera name" if camera is not None else f"camera folder {source / cam}: camera name")
     video_fps = None
     if source.is_file():
         video_fps = _video_fps(source)
     rules = dict(fps=fps if fps is not None else (None if add else video_fps), start=start, add=add,
                  overwrite=overwrite)
     existing = existing_take(dataset, subject, take, **rules)
-    replacing = [f"/Take/Capture/Cameras/{camera}.liplab:{kind}"]
-    if existing is not None and kind in existing.asset_kinds(camera) and not overwrite:
-        raise InputError(f"take {take} already has {kind} assets for camera {camera} (use --overwrite)")
-    files = list_images(source) if source.is_dir() else None
-    if existing is not None and files is not None:
-        _check_frames(existing, len(files), f"{source} ({len(files)} images)", replacing=replacing)
-    check_dataset_writable(dataset, subject, Path(dataset) / subject / ASSET_DIRS[kind] / camera)
+    replacing = [f"/Take/Capture/Cameras/{cam}.liplab:{kind}" for cam, _ in sources]
+    if existing is not None and not overwrite:
+        for cam, _ in sources:
+            if kind in existing.asset_kinds(cam):
+                raise InputError(f"take {take} already has {kind} assets for camera {cam} (use --overwrite)")
+    files = {cam: list_images(path) for cam, path in sources if path.is_dir()}
+    if len(files) > 1:
+        (first, n0), *rest = ((cam, len(f)) for cam, f in files.items())
+        for cam, n in rest:
+            if n != n0:
+                raise InputError(f"camera {cam} has {n} images ({source / cam}) but camera {first} has {n0}; every "
+                                 f"camera of a take needs the same frame count")
+    if existing is not None and files:
+        n = len(next(iter(files.values())))
+        what = f"{source} ({n} images)" if camera is not None else f"{source} ({len(files)} cameras x {n} images)"
+        _check_frames(existing, n, what, replacing=replacing)
+    check_dataset_writable(dataset, subject, *(Path(dataset) / subject / ASSET_DIRS[kind] / cam for cam, _ in sources))
     t, _ = target_take(dataset, subject, take, **rules)
     from liplab.dataset import assets
 
-    with assets.staging(t, camera, kind) as folder:
-        if files is not None:
-            paths, size = _import_image_folder(files, folder)
-        else:
-            paths, size = _import_video(source, folder)
-            _check_frames(t, len(paths), f"{source} ({len(paths)} video frames)", replacing=replacing)
-        if t.has_calibration(camera):
-            cam = t.read_camera(camera)
-            if (cam.width, cam.height) != size:
-                raise InputError(f"{source}: images are {size[0]}x{size[1]} but camera {camera} is calibrated "
-                                 f"for {cam.width}x{cam.height}")
+    staged, sizes = [], {}
+    with contextlib.ExitStack() as stack:
+        for cam, path in sources:
+            folder = stack.enter_context(assets.staging(t, cam, kind))
+            if cam in files:
+                paths, size = _import_image_folder(files[cam], folder)
+            else:
+                paths, size = _import_video(path, folder)
+                _check_frames(t, len(paths), f"{path} ({len(paths)} video frames)", replacing=replacing)
+            if t.has_calibration(cam):
+                c = t.read_camera(cam)
+                if (c.width, c.height) != size:
+                    raise InputError(f"{path}: images are {size[0]}x{size[1]} but camera {cam} is calibrated "
+                                     f"for {c.width}x{c.height}")
+            staged.append((cam, folder, [p.name for p in paths]))
+            sizes[cam] = (len(paths), size)
         mark = (lambda tk: tk.write_attribute("", "tattooed", True)) if tattooed else None
-        out_dir, removed = assets.install(t, camera, kind, folder, [p.name for p in paths], before_save=mark)
+        outs, removed = assets.install_many(t, kind, staged, before_save=mark)
     s = Summary(t.path)
-    s.add(f"wrote {len(paths)} {size[0]}x{size[1]} frames of camera {camera} to {out_dir} and their paths "
-          f"({kind}) into {t.path}")
+    for (cam, _, _), out_dir in zip(staged, outs):
+        n, size = sizes[cam]
+        s.add(f"wrote {n} {size[0]}x{size[1]} frames of camera {cam} to {out_dir} and their paths "
+              f"({kind}) into {t.path}")
     if removed:
         s.add(f"removed {len(removed)} folder(s) of frames the take no longer references")
     if tattooed:

@@ -381,6 +381,34 @@ def _rig(folder: Path, name: str = "rig", variant: str = "ok", landmarks: bool |
     return target
 
 
+def _camera_folders(folder: Path, name: str = "frames", cameras: tuple = ("cam2", "cam3"), counts: tuple = (),
+                    big: str = "", loose: bool = False) -> Path:
+    """A folder of one image folder per camera (``cameras``, ``counts`` images each, default F; camera ``big``'s
+    images 40x30), plus an image file at the top when ``loose`` (mixed contents)."""
+    target = folder / name
+    target.mkdir(parents=True)
+    for i, cam in enumerate(cameras):
+        n = counts[i] if i < len(counts) else F
+        write_images(target / cam, n=n, size=(40, 30) if cam == big else SIZE, seed=i)
+    if loose:
+        write_images(target, n=1, seed=9)
+    return target
+
+
+def _landmark_folder(folder: Path, name: str = "landmarks", cameras: tuple = ("mono",), frames: tuple = (),
+                     pts: bool = False) -> Path:
+    """A folder of one ``<camera>.csv`` per camera (``frames`` rows each, default F), plus a .pts file when
+    ``pts`` (mixed contents)."""
+    target = folder / name
+    target.mkdir(parents=True)
+    for i, cam in enumerate(cameras):
+        _landmarks(target, name=f"{cam}.csv", fmt="csv", frames=frames[i] if i < len(frames) else F)
+    if pts:
+        (target / "000.pts").write_text("version: 1\nn_points: 68\n{\n}\n")
+    return target
+
+
 GENERATORS = {"npz": _npz, "bytes": _bytes, "text": _text, "cameras": _cameras, "images": _images,
               "objs": _objs, "recipe": _recipe, "model": _model, "folder": _folder, "file": _file,
-              "video": _video, "landmarks": _landmarks, "rig": _rig}
+              "video": _video, "landmarks": _landmarks, "rig": _rig,
+              "camera_folders": _camera_folders, "landmark_folder": _landmark_folder}
