@@ -54,8 +54,10 @@ def _progress_enabled() -> bool:
 
 
 def progress(iterable: Iterable[T], *, desc: str, total: int | None = None, unit: str = "frame") -> Iterable[T]:
-    """tqdm progress bar over ``iterable`` (disabled when stderr is not a terminal)."""
+    """tqdm progress bar over ``iterable`` (disabled when stderr is not a terminal: then ``iterable`` itself,
+    without importing tqdm, a fifth of a second per process)."""
+    if not _progress_enabled():
+        return iterable
     from tqdm.auto import tqdm
 
-    return tqdm(iterable, desc=f"liplab {desc}", total=total, unit=unit, disable=not _progress_enabled(),
-                leave=False, dynamic_ncols=True)
+    return tqdm(iterable, desc=f"liplab {desc}", total=total, unit=unit, leave=False, dynamic_ncols=True)

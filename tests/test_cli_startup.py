@@ -11,7 +11,8 @@ from pathlib import Path
 
 import pytest
 
-HEAVY = ("sklearn", "pxr", "open3d", "cv2", "scipy.sparse", "liplab.correction.model", "liplab.dataset.dataset")
+HEAVY = ("sklearn", "pxr", "open3d", "cv2", "scipy.sparse", "pandas", "tqdm", "liplab.correction.model",
+         "liplab.dataset.dataset")
 
 
 def test_help_loads_no_heavy_library():
@@ -50,3 +51,26 @@ def test_code_key_closure_sees_through_lazy_packages():
 
     closure = import_closure("liplab.stages")
     assert {"liplab.correction.stage", "liplab.correction.model", "liplab.dataset.dataset"} <= closure
+
+
+def test_converters_load_only_what_they_need(tmp_path):
+    """A `convert meshes` of binary PLY files (the plain-files export's) loads neither Open3D nor pandas nor
+    tqdm (no progress bar without a terminal): seconds per call in a script that makes hundreds."""
+    import os
+
+    import numpy as np
+
+    from liplab.dataset.meshio import write_ply
+
+    (tmp_path / "m").mkdir()
+    pts = np.random.default_rng(0).normal(size=(2, 4, 3))
+    for i in range(2):
+        write_ply(tmp_path / "m" / f"{i}.ply", pts[i], np.array([[0, 1, 2], [0, 2, 3]]))
+    code = ("import sys\n"
+            "from liplab.cli import main\n"
+            f"assert main(['convert', 'meshes', {str(tmp_path / 'm')!r}, '--dataset', {str(tmp_path / 'ds')!r}, "
+            "'--subject', 'S', '--take', 'T']) == 0\n"
+            "print('loaded:' + ','.join(m for m in ('open3d', 'pandas', 'tqdm') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "LIPLAB_PROGRESS": "0"}).stdout
+    assert out.strip().splitlines()[-1] == "loaded:", out

@@ -238,3 +238,47 @@ def test_units_conversion(cli, tmp_path):
                        "--subject", "S1", "--take", "T1")
     assert code == 0, err
     assert np.allclose(_take(tmp_path / "ds").read_mesh("GroundTruth"), pts, atol=1e-5)
+
+
+def test_binary_triangle_ply_read_without_open3d_as_open3d_reads_it(tmp_path):
+    """liplab's own PLY (and other binary triangle PLYs: double coordinates, big-endian, extra vertex
+    properties, per-vertex or per-face UVs) is read by numpy to the very arrays the Open3D path returns;
+    anything else (polygons, ASCII, damage) still goes through Open3D."""
+    from liplab.dataset import meshio
+
+    pts, faces = _sequence(F=1)
+    rng = np.random.default_rng(1)
+    write_ply(tmp_path / "plain.ply", pts[0], faces)
+    write_ply(tmp_path / "st.ply", pts[0], faces, uv=rng.uniform(size=(len(pts[0]), 2)))
+    write_ply(tmp_path / "texcoord.ply", pts[0], faces, uv=rng.uniform(size=(len(faces), 3, 2)))
+    for order, fmt in (("<", "binary_little_endian"), (">", "binary_big_endian")):
+        v = np.empty(len(pts[0]), [(c, order + "f8") for c in "xyz"] + [("nx", order + "f4")])
+        for i, c in enumerate("xyz"):
+            v[c] = pts[0][:, i].astype(np.float64) * 1.1
+        f = np.empty(len(faces), [("n", "u1"), ("i", order + "u4", (3,))])
+        f["n"], f["i"] = 3, faces
+        head = (f"ply\nformat {fmt} 1.0\nelement vertex {len(v)}\nproperty double x\nproperty double y\n"
+                f"property double z\nproperty float nx\nelement face {len(f)}\nproperty list uchar uint vertex_indices\n"
+                f"end_header\n")
+        (tmp_path / f"double{order == '<'}.ply").write_bytes(head.encode() + v.tobytes() + f.tobytes())
+    for path in sorted(tmp_path.glob("*.ply")):
+        fast = meshio._read_binary_triangles(path)
+        assert fast is not None, path
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(meshio, "_read_binary_triangles", lambda p: None)
+            slow = meshio.read_ply(path)
+        for k in ("points", "faces", "uv"):
+            a, b = getattr(fast, k), getattr(slow, k)
+            assert (a is None) == (b is None) and (a is None or (a.dtype == b.dtype and np.array_equal(a, b))), (path, k)
+        assert fast.triangulated == slow.triangulated == 0
+    # a quad PLY (polygons), an ASCII one and a truncated one are left to Open3D
+    quads = tmp_path / "other"
+    quads.mkdir()
+    (quads / "quad.ply").write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+                                    "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+                                    "end_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n")
+    data = (tmp_path / "plain.ply").read_bytes()
+    (quads / "cut.ply").write_bytes(data[:-10])
+    for p in quads.iterdir():
+        assert meshio._read_binary_triangles(p) is None, p
+    assert meshio.read_ply(quads / "quad.ply").triangulated == 1

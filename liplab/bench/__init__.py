@@ -95,13 +95,20 @@ def best_time(fn: Callable[[], object], *, repeat: int = 3, number: int = 1) -> 
     return best
 
 
+def suite_names() -> list[str]:
+    """The suites' names, from their module names (``suite_<name>``) without importing them: the CLI's
+    parser lists them for every command."""
+    return sorted(info.name[len("suite_"):] for info in pkgutil.iter_modules(__path__) if info.name.startswith("suite_"))
+
+
 def suites() -> dict[str, object]:
     found = {}
-    for info in pkgutil.iter_modules(__path__):
-        if info.name.startswith("suite_"):
-            mod = importlib.import_module(f"{__name__}.{info.name}")
-            found[mod.NAME] = mod
-    return dict(sorted(found.items()))
+    for name in suite_names():
+        mod = importlib.import_module(f"{__name__}.suite_{name}")
+        if mod.NAME != name:
+            raise RuntimeError(f"benchmark module suite_{name} names itself {mod.NAME!r}; NAME must be {name!r}")
+        found[name] = mod
+    return found
 
 
 HEADER = ("# Performance\n\nEvery figure below is measured by `liplab bench <suite>` on the machine named in its "

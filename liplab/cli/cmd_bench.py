@@ -15,9 +15,9 @@ written to the report unless --report is given)."""
 
 
 def add_arguments(p):
-    from liplab.bench import suites
+    from liplab.bench import suite_names
 
-    p.add_argument("suite", choices=sorted(suites()) + ["all"], help="which suite to run")
+    p.add_argument("suite", choices=suite_names() + ["all"], help="which suite to run")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     p.add_argument("--report", type=Path, default=None,
                    help="Markdown report to update (default: reports/performance.md; --quick runs write nothing "

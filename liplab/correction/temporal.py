@@ -31,7 +31,6 @@ import re
 from dataclasses import dataclass
 
 import numpy as np
-import pandas as pd
 
 from liplab.errors import InputError
 
@@ -327,6 +326,8 @@ def temporal_cv(ho: HeldOut, fps: float, *, candidates=CANDIDATES, quantiles=FAL
     over all held-out frames. The fallback thresholds (quantiles of the held-out OOD scores) are scored
     the same way, without smoothing (the two are chosen independently). Returns ``{"smooth": spec, "ood_fallback": T or None, "table":
     DataFrame, "frames", "folds"}``."""
+    import pandas as pd  # here, not at the top: `liplab --help` (every command) imports this module for SMOOTH_HELP
+
     rows, ood_all, raw = [], None, None
     for sm in candidates:
         e, ood_all = _score(ho, sm, fps)

@@ -1,6 +1,7 @@
 """Per-frame mesh files (OBJ, PLY) in and out, and mesh sequences of one topology.
 
-PLY files are read with Open3D. OBJ files are read by a small vectorized
+PLY files are read with Open3D, except binary triangle PLY files (liplab's own, most tools'), which
+a numpy reader here reads to the same arrays without importing Open3D. OBJ files are read by a small vectorized
 reader here, because Open3D 0.20 imports OBJ through ASSIMP, which renumbers
 vertices in order of first use by a face and splits them at UV seams: vertex
 ids would no longer match the user's files (landmarks, masks and
@@ -165,13 +166,21 @@ def _ply_header(path: Path) -> dict:
 
 
 def read_ply(path: str | os.PathLike) -> MeshFile:
-    """Read a PLY triangle mesh with Open3D (vertex order is kept; polygons come back triangulated)."""
-    import open3d as o3d
+    """Read a PLY triangle mesh (vertex order is kept; polygons come back triangulated).
 
+    A binary PLY of triangles (what liplab and most tools write) is read here with numpy
+    (:func:`_read_binary_triangles`: the same arrays Open3D returns, without importing Open3D, which
+    costs seconds per process); everything else (ASCII, polygons, unusual layouts, damaged files) with
+    Open3D."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"mesh file not found: {path}")
     declared = _ply_header(path)
+    direct = _read_binary_triangles(path)
+    if direct is not None:
+        return direct
+    import open3d as o3d
+
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         mesh = o3d.io.read_triangle_mesh(str(path))
     pts = np.asarray(mesh.vertices)
@@ -225,6 +234,37 @@ def _ply_layout(path: Path):
     return fmt, elements, data, body
 
 
+def _read_binary_triangles(path: Path) -> MeshFile | None:
+    """A binary PLY with exactly a ``vertex`` element (float or double ``x y z``) and a ``face`` element whose
+    ``vertex_indices`` lists all have 3 valid indices, read with numpy: points float64, faces int32 and
+    texture coordinates, as :func:`read_ply` returns them through Open3D. None for any other file (Open3D
+    reads it, and reports its defects)."""
+    try:
+        fmt, elements, data, body = _ply_layout(path)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    if fmt not in ("binary_little_endian", "binary_big_endian") or sorted(e[0] for e in elements) != ["face", "vertex"]:
+        return None
+    types = {name: dict(plist) for name, _, plist in elements}
+    counts = {name: count for name, count, _ in elements}
+    if any(types["vertex"].get(c) not in ("float", "float32", "double", "float64") for c in "xyz") \
+            or not isinstance(types["face"].get("vertex_indices"), tuple) or not counts["vertex"] or not counts["face"]:
+        return None
+    try:
+        records = _ply_records(fmt, elements, data, body, wanted=("vertex", "face"))
+    except (ValueError, KeyError, IndexError, TypeError):  # truncated, or a type this reader does not know
+        return None
+    if records is None:
+        return None
+    v, idx = records["vertex"], records["face"]["vertex_indices"]
+    if idx.ndim != 2 or idx.shape[1] != 3 or not np.issubdtype(idx.dtype, np.integer) \
+            or idx.min() < 0 or idx.max() >= counts["vertex"]:
+        return None
+    points = np.stack([np.asarray(v[c], np.float64) for c in "xyz"], axis=1)
+    faces = np.ascontiguousarray(idx, dtype=np.int32)
+    return MeshFile(points=points, faces=faces, uv=_uv_of_records(path, elements, records, faces), triangulated=0)
+
+
 def _ply_uv(path: Path, faces: np.ndarray) -> np.ndarray | None:
     """Texture coordinates of a PLY triangle mesh, per corner (T, 3, 2): per-vertex ``s t`` (or ``u v``,
     ``texture_u texture_v``) or the per-face ``texcoord`` list MeshLab writes; None when it has none or
@@ -233,14 +273,27 @@ def _ply_uv(path: Path, faces: np.ndarray) -> np.ndarray | None:
         fmt, elements, data, body = _ply_layout(path)
     except (ValueError, UnicodeDecodeError):
         return None
-    props = {name: [p for p, _ in plist] for name, _, plist in elements}
-    vertex_uv = next((pair for pair in _PLY_VERTEX_UV if set(pair) <= set(props.get("vertex", []))), None)
-    if vertex_uv is None and "texcoord" not in props.get("face", []):
+    if not _has_uv(elements):
         return None
     try:
         records = _ply_records(fmt, elements, data, body, wanted=("vertex", "face"))
     except (ValueError, KeyError, IndexError, TypeError):
         records = None
+    return _uv_of_records(path, elements, records, faces)
+
+
+def _has_uv(elements) -> bool:
+    props = {name: [p for p, _ in plist] for name, _, plist in elements}
+    return any(set(pair) <= set(props.get("vertex", [])) for pair in _PLY_VERTEX_UV) \
+        or "texcoord" in props.get("face", [])
+
+
+def _uv_of_records(path: Path, elements, records: dict | None, faces: np.ndarray) -> np.ndarray | None:
+    """The per-corner texture coordinates of :func:`_ply_uv` from the file's parsed ``records``."""
+    if not _has_uv(elements):
+        return None
+    props = {name: [p for p, _ in plist] for name, _, plist in elements}
+    vertex_uv = next((pair for pair in _PLY_VERTEX_UV if set(pair) <= set(props.get("vertex", []))), None)
     if records is None:
         warn(f"{path}: texture coordinates not read (faces with different corner counts in a binary PLY)")
         return None
