@@ -20,9 +20,11 @@ convert`` alone (``tests/test_plain_files.py`` runs it and compares the reports)
         cameras.yml                         OpenCV FileStorage, one mapping per camera (convert cameras;
                                               OpenCV pixel centres); studio cameras only where they
                                               have frames (the reference capture)
-        frames/<cam>/NNNNN.png              frames of every camera that has any (convert images)
+        frames/<cam>/NNNNN.png              frames of every camera that has any (convert images frames/:
+                                              every camera in one call)
         tattooed                            empty file: the frames show lip tattoos (--tattooed)
-        landmarks/<cam>.csv                 OpenFace-style x_0..x_67, y_0..y_67 (convert landmarks)
+        landmarks/<cam>.csv                 OpenFace-style x_0..x_67, y_0..y_67 (convert landmarks
+                                              landmarks/: every camera in one call)
         meshes/NNNNN.ply                    the HQ mesh sequence (binary PLY, or OBJ), cm (convert meshes)
         labels.json                         lip contour labels (convert labels)
         categories.txt                      one category per frame (convert categories)
