@@ -43,7 +43,7 @@ def run_block(block: str, cwd: Path, timeout: int = 3600) -> subprocess.Complete
 def compare_datasets(native, plain, subjects=None) -> list[str]:
     """What differs between two datasets in what the main job reads (empty: nothing). Meshes, frames,
     landmarks, categories, tattoo marks, the manifest and the reference captures must be bitwise equal;
-    cameras and the tracker model equal to 1e-12."""
+    cameras and the tracker model (in cm) equal to 1e-12."""
     from liplab.dataset import Dataset
     from liplab.face_model import FaceModel
 
@@ -53,7 +53,9 @@ def compare_datasets(native, plain, subjects=None) -> list[str]:
         out.append("manifest differs")
     ma, mb = FaceModel.load(a.root / "tracker" / "model.npz"), FaceModel.load(b.root / "tracker" / "model.npz")
     for k in ("neutral", "identity_basis", "blendshapes", "landmark_bary", "contour_field"):
-        d = float(np.abs(np.asarray(getattr(ma, k), float) - np.asarray(getattr(mb, k), float)).max())
+        # shapes compared in cm: the synthetic tracker's model is stored in mm, an imported one in cm
+        sa, sb = (ma.unit_scale, mb.unit_scale) if k in ("neutral", "identity_basis", "blendshapes") else (1, 1)
+        d = float(np.abs(np.asarray(getattr(ma, k), float) * sa - np.asarray(getattr(mb, k), float) * sb).max())
         if d > 1e-12:
             out.append(f"tracker model {k} differs by {d:.3g}")
     for k in ("faces", "landmark_tri", "lip_vertices", "mouth_vertices"):
