@@ -112,3 +112,83 @@ def test_canny_baseline_is_soft_and_inside_roi():
     assert m[29:31, 20:60].max() == 1.0
     res = boundary_prf(m, [np.array([[10.5, 29.5], [69.5, 29.5]])], roi=(10, 10, 70, 50), thin=False)
     assert res["f"] > 0.9
+
+
+# ------------------------------------------------------------------ the compiled fast path = the references
+def _random_mask(rng, h, w, density, blobs):
+    m = rng.random((h, w)) < density
+    for _ in range(blobs):                                # thick blobs and bands: several thinning passes
+        y, x = rng.integers(0, h), rng.integers(0, w)
+        m[max(y - rng.integers(1, 6), 0):y + rng.integers(1, 6), max(x - rng.integers(1, 9), 0):x + rng.integers(1, 9)] = True
+    return m
+
+
+def test_thin_tables_are_skimages():
+    from skimage.morphology._skeletonize import G123_LUT, G123P_LUT
+
+    from liplab.contours._boundary import thin_luts
+
+    a, b = thin_luts()
+    assert np.array_equal(a, G123_LUT) and np.array_equal(b, G123P_LUT)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 100_000), h=st.integers(1, 40), w=st.integers(1, 40), density=st.floats(0.0, 0.9),
+       blobs=st.integers(0, 6))
+def test_thin_kernel_equals_skimage(seed, h, w, density, blobs):
+    from skimage.morphology import thin as sk_thin
+
+    from liplab.contours._boundary import thin, thin_luts
+
+    m = _random_mask(np.random.default_rng(seed), h, w, density, blobs)
+    pad = np.zeros((h + 2, w + 2), np.uint8)
+    pad[1:-1, 1:-1] = m
+    n = thin(pad, *thin_luts())
+    ref = sk_thin(m)
+    assert np.array_equal(pad[1:-1, 1:-1].astype(bool), ref) and n == ref.sum()
+    assert not pad[0].any() and not pad[-1].any() and not pad[:, 0].any() and not pad[:, -1].any()
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 100_000), h=st.integers(1, 30), w=st.integers(1, 30), dp=st.floats(0.0, 0.6),
+       dg=st.floats(0.0, 0.6), tol=st.floats(0.5, 4.0))
+def test_match_kernel_equals_hopcroft_karp(seed, h, w, dp, dg, tol):
+    from liplab.contours._boundary import match_count
+    from liplab.contours.evaluate import _tolerance_offsets
+
+    rng = np.random.default_rng(seed)
+    P, G = rng.random((h, w)) < dp, rng.random((h, w)) < dg
+    gidx = np.full((h, w), -1, np.int64)
+    gidx[G] = np.arange(G.sum())
+    got = match_count(P.astype(np.uint8), gidx, int(G.sum()), _tolerance_offsets(tol))
+    assert got == _match_count(np.argwhere(P).astype(float), np.argwhere(G).astype(float), tol)
+
+
+def test_tolerance_offsets_are_the_kd_tree_ball():
+    from scipy.spatial import cKDTree
+
+    from liplab.contours.evaluate import _tolerance_offsets
+
+    grid = np.argwhere(np.ones((21, 21), bool)).astype(float) - 10
+    for tol in (0.5, 1.0, 1.5, 2.0, 2.5, np.sqrt(5), 3.0, 4.2):
+        ball = cKDTree(grid).query_ball_point([0.0, 0.0], r=tol + 1e-9)
+        assert sorted(map(tuple, grid[ball].astype(int))) == sorted(map(tuple, _tolerance_offsets(tol)))
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 100_000), thin=st.booleans(), tol=st.sampled_from([1.0, 2.0, 3.0]))
+def test_boundary_counts_equal_the_reference(seed, thin, tol):
+    """Soft maps with ridges, plateaus, noise and repeated values (the Canny-like case), every threshold."""
+    from liplab.contours.evaluate import _boundary_counts_reference
+
+    rng = np.random.default_rng(seed)
+    gt = rasterize_polylines(ARC, (H, W)) | rasterize_polylines(LINE, (H, W))
+    soft = _soft(np.roll(gt, rng.integers(-3, 4), axis=0), rng.uniform(0.6, 2.5))
+    soft = np.clip(soft + rng.normal(0, rng.uniform(0, 0.3), soft.shape), 0, 1).astype(np.float32)
+    if not thin:
+        soft = np.round(soft * 9) / 9                      # k/9 levels: many thresholds keep the same pixels
+    roi = (int(rng.integers(0, 20)), int(rng.integers(0, 15)), int(rng.integers(50, W + 1)), int(rng.integers(40, H + 1)))
+    a = boundary_counts(soft, ARC, tol_px=tol, roi=roi, thin=thin)
+    b = _boundary_counts_reference(soft, ARC, tol_px=tol, roi=roi, thin=thin)
+    for k in ("threshold", "n_pred", "n_gt", "matched"):
+        assert np.array_equal(a[k], b[k]), k

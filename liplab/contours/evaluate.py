@@ -5,19 +5,23 @@ Protocol (Martin, Fowlkes & Malik 2004; the BSDS500 ``edgesEvalImg`` code):
 1. **Thin the prediction.** Non-maximum suppression of the likelihood map across its ridges
    (:func:`nms`: the lightly smoothed map is compared with its neighbours at ±1 px along the ridge
    normal — the dominant direction of the local structure tensor — sampled bilinearly), then, at each threshold, the binary map is thinned
-   to one-pixel width (``skimage.morphology.thin``, the ``bwmorph(..., 'thin', inf)`` of BSDS).
+   to one-pixel width (``skimage.morphology.thin``, the ``bwmorph(..., 'thin', inf)`` of BSDS; run
+   by an exact compiled equivalent on the set pixels only, :func:`liplab.contours._boundary.thin`).
 2. **Rasterize the truth.** Ground-truth polylines (pixel xy, pixel centres at +0.5) are drawn as
    8-connected one-pixel curves (``cv2.polylines`` with sub-pixel precision).
 3. **Match.** A predicted pixel and a true pixel may be matched when their distance is at most
    ``tol_px``; each pixel is matched at most once. BSDS's ``correspondPixels`` solves a min-cost
    assignment with outlier costs; its matched *count* is a maximum-cardinality bipartite matching
-   of that tolerance graph, which is computed here exactly (Hopcroft–Karp,
-   ``scipy.sparse.csgraph.maximum_bipartite_matching``). precision = matched predicted pixels /
-   predicted pixels, recall = matched true pixels / true pixels, F = 2PR / (P + R).
+   of that tolerance graph, which is computed here exactly (augmenting paths on the pixel grid,
+   :mod:`liplab.contours._boundary`; the maximum is unique, so any exact algorithm gives the same
+   count — ``_match_count`` keeps the k-d tree + Hopcroft–Karp reference). precision = matched
+   predicted pixels / predicted pixels, recall = matched true pixels / true pixels, F = 2PR / (P + R).
 4. **Threshold.** A fixed ``threshold``, or a sweep: ``boundary_prf`` picks the best threshold of
    one image; :func:`boundary_prf_dataset` sums the counts over images per threshold and picks the
    single best threshold for the whole set (BSDS's ODS, "optimal dataset scale"), and also reports
-   OIS (best threshold per image).
+   OIS (best threshold per image). The binary maps of a sweep are nested (a higher threshold keeps a
+   subset), so two thresholds that keep the same number of pixels keep the same pixels: their
+   counts are computed once.
 
 Everything is restricted to the ROI when one is given (both the predicted and the true pixels).
 """
@@ -100,7 +104,11 @@ def rasterize_polylines(polylines, shape) -> np.ndarray:
 
 
 def _match_count(P: np.ndarray, G: np.ndarray, tol: float) -> int:
-    """Maximum-cardinality matching between point sets P, G (k, 2) with edges for distance ≤ tol."""
+    """Maximum-cardinality matching between point sets P, G (k, 2) with edges for distance ≤ tol.
+
+    The reference (k-d tree + Hopcroft–Karp) of the pixel-grid kernel that :func:`boundary_counts`
+    uses (:func:`liplab.contours._boundary.match_count`); tests and ``liplab bench evaluation``
+    compare the two."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import maximum_bipartite_matching
     from scipy.spatial import cKDTree
@@ -117,16 +125,16 @@ def _match_count(P: np.ndarray, G: np.ndarray, tol: float) -> int:
     return int((match >= 0).sum())
 
 
-def boundary_counts(pred, gt_polylines, *, tol_px: float = 2.0, roi=None, thresholds=None,
-                    thin: bool = True, nms_sigma: float = 1.0) -> dict:
-    """Per-threshold match counts of one image (see the module docstring).
+def _tolerance_offsets(tol: float) -> np.ndarray:
+    """(k, 2) int64 pixel offsets (dy, dx) within ``tol``: the k-d tree's test d² ≤ (tol + 1e-9)²."""
+    r = int(np.floor(tol + 1e-9))
+    d = np.arange(-r, r + 1)
+    dy, dx = (a.ravel() for a in np.meshgrid(d, d, indexing="ij"))
+    keep = (dy * dy + dx * dx).astype(np.float64) <= (tol + 1e-9) ** 2
+    return np.ascontiguousarray(np.stack([dy[keep], dx[keep]], 1), dtype=np.int64)
 
-    Returns dict of arrays over ``thresholds``: ``threshold``, ``n_pred``, ``n_gt`` (scalar
-    broadcast), ``matched`` (the matching is one-to-one: matched predicted = matched true pixels).
-    ``thin=False`` skips NMS and thinning (for maps that are already thin, e.g. Canny).
-    """
-    from skimage.morphology import thin as sk_thin
 
+def _prepare(pred, gt_polylines, tol_px, roi, thresholds, thin, nms_sigma):
     E = _check_pred(pred)
     if not (np.isfinite(tol_px) and tol_px > 0):
         raise InputError(f"tol_px must be positive, got {tol_px}")
@@ -137,6 +145,51 @@ def boundary_counts(pred, gt_polylines, *, tol_px: float = 2.0, roi=None, thresh
         E = nms(E, sigma=nms_sigma)
     E = E[y0:y1, x0:x1]
     gt = rasterize_polylines(gt_polylines, (H, W))[y0:y1, x0:x1]
+    return E, gt, thr
+
+
+def boundary_counts(pred, gt_polylines, *, tol_px: float = 2.0, roi=None, thresholds=None,
+                    thin: bool = True, nms_sigma: float = 1.0) -> dict:
+    """Per-threshold match counts of one image (see the module docstring).
+
+    Returns dict of arrays over ``thresholds``: ``threshold``, ``n_pred``, ``n_gt`` (scalar
+    broadcast), ``matched`` (the matching is one-to-one: matched predicted = matched true pixels).
+    ``thin=False`` skips NMS and thinning (for maps that are already thin, e.g. Canny).
+    Exactly :func:`_boundary_counts_reference` (skimage thinning, k-d tree + Hopcroft–Karp), faster.
+    """
+    from liplab.contours import _boundary
+
+    E, gt, thr = _prepare(pred, gt_polylines, tol_px, roi, thresholds, thin, nms_sigma)
+    h, w = E.shape
+    gidx = np.full((h, w), -1, np.int64)
+    n_gt = int(np.count_nonzero(gt))
+    gidx[gt] = np.arange(n_gt)
+    offsets = _tolerance_offsets(tol_px)
+    lut1, lut2 = _boundary.thin_luts()
+    padded = np.zeros((h + 2, w + 2), np.uint8)
+    n_pred, matched = np.zeros(len(thr), np.int64), np.zeros(len(thr), np.int64)
+    done: dict[int, tuple[int, int]] = {}       # pixels kept -> (n_pred, matched): nested maps
+    for k, t in enumerate(thr):
+        b = E >= max(t, 1e-12)
+        n = int(np.count_nonzero(b))
+        if n not in done:
+            if n == 0:
+                done[n] = (0, 0)
+            else:
+                padded[1:-1, 1:-1] = b
+                n_p = _boundary.thin(padded, lut1, lut2) if thin else n
+                done[n] = (n_p, int(_boundary.match_count(padded[1:-1, 1:-1], gidx, n_gt, offsets)))
+        n_pred[k], matched[k] = done[n]
+    return {"threshold": thr, "n_pred": n_pred, "n_gt": np.full(len(thr), n_gt, np.int64), "matched": matched}
+
+
+def _boundary_counts_reference(pred, gt_polylines, *, tol_px: float = 2.0, roi=None, thresholds=None,
+                               thin: bool = True, nms_sigma: float = 1.0) -> dict:
+    """:func:`boundary_counts` as first written (skimage thinning and :func:`_match_count` at every
+    threshold): the oracle of the tests and the reference of ``liplab bench evaluation``."""
+    from skimage.morphology import thin as sk_thin
+
+    E, gt, thr = _prepare(pred, gt_polylines, tol_px, roi, thresholds, thin, nms_sigma)
     G = np.argwhere(gt).astype(np.float64)
     n_pred, matched = np.zeros(len(thr), np.int64), np.zeros(len(thr), np.int64)
     for k, t in enumerate(thr):
