@@ -144,6 +144,50 @@ def test_problem_is_honest_floor_ordering():
     assert np.mean(easy) < 0.5 * np.mean(hard)
 
 
+def test_floor_one_pass_equals_the_two_reference_passes():
+    """floor_frames (one HQ surface and scene per frame, mouth-only closest points) gives bit for bit what
+    the two passes of the reference give (without and with the ICP refit)."""
+    from liplab.synth.honesty import _floor_reference, floor_frames, representational_floor
+
+    rec = load_recipe(RECIPE, "quick")
+    model = tm.build_tracker_model()
+    C, cats = pf.performance(["rolling", "speech"], 24, np.random.default_rng(3))
+    C = C[::8][:3]
+    ident = rec.subjects["S3"].identity
+    got = floor_frames(ident, C, model, icp_iterations=2)
+    ref = _floor_reference(ident, C, model, icp_iterations=2)
+    for a, b in zip(got, ref):
+        assert np.array_equal(a, b), (a, b)
+    e, s = representational_floor(ident, C, model, surface=True, icp_iterations=2)
+    assert np.array_equal(e, ref[0]) and np.array_equal(s, ref[2])
+
+
+class _ReversedExecutor:
+    """Runs the tasks last to first (as a cluster may finish them), results in task order."""
+
+    distributed = True
+
+    def run(self, tasks, *, desc):
+        out = [None] * len(tasks)
+        for i in reversed(range(len(tasks))):
+            out[i] = tasks[i].fn(*tasks[i].args)
+        return out
+
+
+def test_floor_table_is_the_same_for_any_task_order():
+    from liplab.synth.honesty import floor_table
+
+    rec = load_recipe(RECIPE, "quick")
+    C, cats = pf.performance(["rolling", "neutral"], 16, np.random.default_rng(4))
+    subjects = {"S1": rec.subjects["S1"].identity}
+    args = ({"S1": C}, {"S1": list(cats)})
+    a = floor_table(subjects, *args, max_frames_per_category=1, seed=1)
+    b = floor_table(subjects, *args, max_frames_per_category=1, seed=1, executor=_ReversedExecutor())
+    assert a.equals(b) and list(a.columns) == ["subject", "category", "frames", "floor_cm", "surface_floor_cm",
+                                               "surface_floor_icp_cm"]
+    assert (a["frames"] == 1).all() and len(a) == len(set(cats))
+
+
 def _digest(root: Path) -> dict:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file() and p.name != "generation_log.json"}

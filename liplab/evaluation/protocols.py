@@ -264,7 +264,8 @@ def run_synth(proto, ds, exp):
             cc += [str(c) for c in z["categories"]]
         if C:
             controls[s], cats[s], idents[s] = np.concatenate(C), cc, rec.subjects[s].identity
-    floor = honesty.floor_table(idents, controls, cats, max_frames_per_category=int(proto.get("max_frames", 40)))
+    floor = honesty.floor_table(idents, controls, cats, max_frames_per_category=int(proto.get("max_frames", 40)),
+                                executor=getattr(exp, "executor", None))   # on a cluster: one task per group
     per_cat = floor.groupby("category").apply(
         lambda g: pd.Series({"frames": int(g["frames"].sum()),
                              "floor_cm": round(float(np.average(g["floor_cm"], weights=g["frames"])), 4),
