@@ -211,6 +211,7 @@ class ContourBaseline:
         A3 = pose[:3, :3]
         t3 = pose[:3, 3]
         Bw = self.B @ A3.T                                                # blendshapes in world directions
+        Bflat = None                       # Bw as (V, K*3), made when first needed (a copy of Bw: once per Bw)
         C0w = ctx.C0 @ A3.T + pose[:3, 3]
         tri = m.faces[m.landmark_tri]
         free = self.pose_free
@@ -241,7 +242,8 @@ class ContourBaseline:
             if found[0].any():
                 W = self.samples.on[np.flatnonzero(found[0])]                       # sparse (n, V)
                 Jo = _projection_jacobian(cam, on[found[0]])
-                Bflat = Bw.transpose(1, 0, 2).reshape(Bw.shape[1], -1)                 # (V, K*3)
+                if Bflat is None:
+                    Bflat = Bw.transpose(1, 0, 2).reshape(Bw.shape[1], -1)             # (V, K*3)
                 Bo = (W @ Bflat).reshape(W.shape[0], self.K, 3).transpose(1, 0, 2)
                 Ao = np.einsum("nij,knj->nik", Jo, Bo).reshape(-1, self.K) / unit
                 tgt = p[found[0]] + a[0][found[0], None] * d[found[0]]
@@ -311,6 +313,7 @@ class ContourBaseline:
                 dR = Rotation.from_rotvec(np.radians(z[-6:-3])).as_matrix()
                 A3, t3 = dR @ A3, t3 + 0.1 * z[-3:]
                 Bw = self.B @ A3.T
+                Bflat = None
                 C0w = ctx.C0 @ A3.T + t3
                 continue
             if self.fix_generic:
