@@ -30,9 +30,9 @@ weight. It uses monocular inputs only, plus the HQ *training* shapes for the per
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import lsq_linear
 from scipy.spatial.transform import Rotation
 
-from liplab.bvls import bvls
 from liplab.correction import SubjectContext, canonical_tracker, canonical_truth, face_mask, read_contour_maps
 from liplab.errors import InputError
 from liplab.features import contour_samples, search_contours
@@ -109,7 +109,7 @@ def personal_blendshapes(ctx: SubjectContext, train_takes: list, *, k: int = N_L
     out = np.empty_like(X0)
     for j in range(len(X0)):          # 30 small bounded least-squares problems
         d = (X0[j] - ctx.C0).ravel()
-        w = bvls(R, Q.T @ d, 0.0, 1.0)
+        w = lsq_linear(R, Q.T @ d, bounds=(0.0, 1.0), method="bvls").x
         out[j] = (d - A @ w).reshape(-1, 3)
     return out
 
@@ -308,7 +308,7 @@ class ContourBaseline:
                     b = b - A[:, :n0] @ w0
                     A, lo, hi = A[:, n0:], lo[n0:], hi[n0:]
                 Q, R = np.linalg.qr(A)
-                z = bvls(R, Q.T @ b, lo, hi)
+                z = lsq_linear(R, Q.T @ b, bounds=(lo, hi), method="bvls").x
                 x = np.concatenate([w0, z[:-6]]) if self.fix_generic else z[:-6]
                 dR = Rotation.from_rotvec(np.radians(z[-6:-3])).as_matrix()
                 A3, t3 = dR @ A3, t3 + 0.1 * z[-3:]
@@ -321,12 +321,12 @@ class ContourBaseline:
                 b = b - A[:, :n0] @ w0
                 A = A[:, n0:]
                 Q, R = np.linalg.qr(A)
-                z = bvls(R, Q.T @ b, 0.0, 1.0)
+                z = lsq_linear(R, Q.T @ b, bounds=(0.0, 1.0), method="bvls").x
                 x = np.concatenate([w0, z])
                 continue
             # min |A x - b|^2 = |R x - Q^T b|^2 + const: the bounded solve runs on the K x K factor
             Q, R = np.linalg.qr(A)
-            x = bvls(R, Q.T @ b, 0.0, 1.0)
+            x = lsq_linear(R, Q.T @ b, bounds=(0.0, 1.0), method="bvls").x
         return C0w + np.tensordot(x, Bw, 1), x
 
 

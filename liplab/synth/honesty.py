@@ -14,7 +14,6 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import lsq_linear
 
-from liplab.bvls import bvls
 from liplab.synth import face as fm
 from liplab.synth import tracker_model as tm
 
@@ -56,7 +55,7 @@ def floor_frames(ident: fm.Identity, controls: np.ndarray, model: tm.TrackerMode
     surf = np.full(len(controls), np.nan)
     hq = fm.hq_topology("quick") if surface else None
     for f in range(len(controls)):      # one small bounded least-squares problem per frame
-        w = bvls(R, B[f], 0.0, 1.0)
+        w = lsq_linear(R, B[f], bounds=(0.0, 1.0), method="bvls").x
         fit = base + (A_bs @ w).reshape(-1, 3)
         errs[f] = np.linalg.norm((fit - H[f])[model.lip_vertices], axis=1).mean() / tm.MODEL_SCALE
         if surface:
@@ -88,7 +87,7 @@ def _surface_fit(base, A_bs, rows, R, Q, w, fit, ident, ctrl, hq, model, iterati
         q = scene.compute_closest_points(o3d.core.Tensor(fit[mouth].astype(np.float32)))["points"].numpy()
         target = fit.copy()
         target[mouth] = q.astype(np.float64)
-        w = bvls(R, (target - base).ravel()[rows] @ Q, 0.0, 1.0)
+        w = lsq_linear(R, (target - base).ravel()[rows] @ Q, bounds=(0.0, 1.0), method="bvls").x
         fit = base + (A_bs @ w).reshape(-1, 3)
     return before, lip_distance(fit)
 

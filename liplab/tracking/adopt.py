@@ -99,14 +99,14 @@ def blendshape_weights(model: FaceModel, X: np.ndarray, C0: np.ndarray) -> np.nd
     """(F, B) float32 blendshape weights in [0, 1] of canonical meshes ``X`` (F, V, 3) over the subject's
     neutral ``C0``, by bounded least squares on every vertex (what the Contour baseline starts from; the
     correction's features come from the meshes, not from these weights)."""
-    from liplab.bvls import bvls      # = scipy.optimize.lsq_linear(method="bvls"), bit for bit
+    from scipy.optimize import lsq_linear
 
     A = np.asarray(model.blendshapes, np.float64).reshape(model.n_blendshapes, -1).T     # (3V, B)
     Q, R = np.linalg.qr(A)                   # ||A w - b|| = ||R w - Q^T b|| + const: a (B, B) problem per frame
     rhs = (np.asarray(X, np.float64) - C0).reshape(len(X), -1) @ Q
     out = np.empty((len(X), model.n_blendshapes), np.float32)
     for f in range(len(X)):
-        out[f] = bvls(R, rhs[f], 0.0, 1.0)
+        out[f] = lsq_linear(R, rhs[f], bounds=(0.0, 1.0), method="bvls").x
     return out
 
 
