@@ -7,6 +7,6 @@ def test_bench_evaluation_quick(cli, tmp_path):
     assert code == 0, err
     text = report.read_text()
     assert "<!-- bench:evaluation -->" in text
-    for what in ("contour F-measure counts", "detector map (NMS + thinning)", "Canny map", "bounded least squares",
+    for what in ("contour F-measure counts", "detector map (NMS + thinning)", "Canny map",
                  "representational floor per frame"):
         assert what in text, what

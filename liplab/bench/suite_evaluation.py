@@ -7,14 +7,12 @@
   ``_boundary_counts_reference`` (``skimage.morphology.thin`` + k-d tree + scipy's Hopcroft–Karp at
   every threshold), the code before. Maps: the boosted detectors' outputs and the Canny baseline on
   synthetic renders (:mod:`liplab.contours.synthetic`, no dataset needed).
-* **Bounded least squares** (the floor, the Contour baseline): :func:`liplab.bvls.bvls` against
-  ``scipy.optimize.lsq_linear(method="bvls")``, whose every step it repeats (same result, bit for bit).
 * **Representational floor** (synth protocol): per frame, the bounded fit, its HQ surface distance
   and the ICP refit. liplab: :func:`liplab.synth.honesty.floor_frames` (one pass). Reference:
   ``_floor_reference`` (the two passes of before, closest points for every model vertex).
 
-Every liplab figure is checked to be identical to its reference's result (the counts; the weights and
-the floors bit for bit) before it is reported. All single-threaded, in this process.
+Every liplab figure is checked to be identical to its reference's result (the counts; the floors bit
+for bit) before it is reported. All single-threaded, in this process.
 
 Not here: the surface metric's closest points (Open3D's Embree point queries, ~3 µs per point), the
 largest remaining cost of the protocols; see the notes of the section.
@@ -63,22 +61,6 @@ def _floor_problem(quick: bool):
     return ident, C, tm.build_tracker_model()
 
 
-def _blendshape_problems(model, quick: bool):
-    """The floor's bounded problems: the 75 x 75 factor of the blendshapes on the mouth rows and the
-    right-hand sides of hard and easy frames of the generic face."""
-    from liplab.synth import face as fm
-    from liplab.synth import performance as pf
-    from liplab.synth import tracker_model as tm
-
-    A_bs = model.blendshapes.reshape(model.blendshapes.shape[0], -1).T
-    rows = np.repeat(model.mouth_vertices, 3)
-    Q, R = np.linalg.qr(A_bs[rows])
-    C, _ = pf.performance(["rolling", "sticky", "pucker", "speech"], 40, np.random.default_rng(3))
-    C = C[::4][:4 if quick else 10]
-    H = tm.face_to_model(fm.evaluate(fm.GENERIC, C, fm.tracker_topology()))
-    return R, (H - model.neutral[None]).reshape(len(C), -1)[:, rows] @ Q
-
-
 def run(quick: bool) -> Section:
     from threadpoolctl import threadpool_limits
 
@@ -103,21 +85,8 @@ def run(quick: bool) -> Section:
                               repeat=rep)
             rows.append(Row(f"contour F-measure counts, one mouth ROI × 53 thresholds, {what}",
                             1e3 * t_new / len(sel), "ms", reference=1e3 * t_ref / len(sel)))
-        # ---------------------------------------------------------------- bounded least squares
-        from scipy.optimize import lsq_linear
-
-        from liplab.bvls import bvls
-
-        ident, C, model = _floor_problem(quick)
-        R, rhs = _blendshape_problems(model, quick)
-        assert all(np.array_equal(bvls(R, b), lsq_linear(R, b, bounds=(0.0, 1.0), method="bvls").x) for b in rhs), \
-            "bvls differs from SciPy"
-        t_new = best_time(lambda: [bvls(R, b) for b in rhs], repeat=rep)
-        t_ref = best_time(lambda: [lsq_linear(R, b, bounds=(0.0, 1.0), method="bvls") for b in rhs], repeat=rep)
-        rows.append(Row("bounded least squares, 75 blendshape weights on the mouth's (rank-deficient) factor, "
-                        "liplab.bvls vs scipy lsq_linear(method='bvls')", 1e3 * t_new / len(rhs), "ms",
-                        reference=1e3 * t_ref / len(rhs)))
         # ---------------------------------------------------------------- representational floor
+        ident, C, model = _floor_problem(quick)
         got = floor_frames(ident, C, model)
         ref = _floor_reference(ident, C, model)
         assert all(np.array_equal(a, b) for a, b in zip(got, ref)), "floor differs from the reference"
