@@ -64,3 +64,19 @@ def test_unknown_registration_method_is_an_input_error(tmp_path):
 
     with pytest.raises(InputError, match="unknown registration method"):
         correspond_subject(None, None, method="magic")
+
+
+def test_fit_does_not_depend_on_the_models_units(model):
+    """The same model stored in cm instead of mm gives the same fit (the data terms are in mm)."""
+    rng = np.random.default_rng(5)
+    X, (s, R, t) = _target(model, rng)
+    V = s * X @ R.T + t
+    arrays = {k: getattr(model, k) for k in ("faces", "neutral", "identity_basis", "blendshapes", "landmark_tri",
+                                             "landmark_bary", "mouth_vertices", "lip_vertices")}
+    cm = FaceModel.from_arrays({**arrays, **{k: arrays[k] * 0.1 for k in ("neutral", "identity_basis", "blendshapes")}},
+                               {"units": "cm"})
+    kw = dict(iterations=30)
+    a = fit_model_to_surface(model, V, model.faces, model.landmarks(V), **kw)
+    b = fit_model_to_surface(cm, V, cm.faces, cm.landmarks(V), **kw)
+    assert np.abs(a.vertices - b.vertices).max() < 1e-6
+    assert np.abs(a.alpha - b.alpha).max() < 1e-6 and np.abs(a.weights - b.weights).max() < 1e-6

@@ -111,6 +111,9 @@ def fit_model_to_surface(model, V, F, landmarks, *, alpha0=None, weights0=None, 
     lower = np.r_[np.full(K, -np.inf), np.zeros(B)]
     upper = np.r_[np.full(K, np.inf), np.ones(B)]
     p0, p1 = expression_prior
+    # the data terms are measured in mm whatever units the model is stored in, so that the fit does
+    # not depend on them (its priors and trust region were chosen against residuals in mm)
+    to_mm = float(getattr(model, "unit_scale", 1.0)) * 10.0
     n_used = 0
     for it in range(iterations):
         Xm = shape(theta)
@@ -122,16 +125,16 @@ def fit_model_to_surface(model, V, F, landmarks, *, alpha0=None, weights0=None, 
         if n_used < 3:
             raise InputError("model registration: fewer than 3 tracker vertices find the HQ surface "
                              "(are the landmarks of the reference capture right?)")
-        sw = np.sqrt(ok.astype(np.float64))
+        sw = np.sqrt(ok.astype(np.float64)) * to_mm
         Pm = (P - t) @ R / s                  # targets and normals in model space
         nm = n @ R
         rows = [np.einsum("vc,vck->vk", nm, J) * sw[:, None],
                 (J * (np.sqrt(point_weight) * sw)[:, None, None]).reshape(-1, K + B),
-                landmark_weight * JL]
+                (landmark_weight * to_mm) * JL]
         rhs = [np.einsum("vc,vc->v", nm, Pm - model.neutral) * sw,
                ((Pm - model.neutral) * (np.sqrt(point_weight) * sw)[:, None]).ravel(),
-               landmark_weight * (((L[known] - t) @ R / s) - L0).ravel()]
-        scale = np.sqrt(float(n_used))
+               (landmark_weight * to_mm) * (((L[known] - t) @ R / s) - L0).ravel()]
+        scale = np.sqrt(float(n_used))           # the prior and the trust region are unitless
         prior = p0 * (p1 / p0) ** (it / max(iterations - 1, 1))
         rows.append(np.diag(np.r_[np.full(K, damping), np.full(B, damping + prior)] * scale))
         rhs.append(damping * scale * theta)
