@@ -6,8 +6,9 @@
 * :mod:`liplab.correction.stage` — `liplab train` and `liplab correct`.
 """
 
-import importlib
 from typing import TYPE_CHECKING
+
+from liplab._lazy import lazy_exports
 
 if TYPE_CHECKING:  # what the lazy names below resolve to, for type checkers and the code keys' import closure
     from liplab.correction.correspond import correspond_subject, reference_landmarks  # noqa: F401
@@ -33,14 +34,4 @@ _EXPORTS = {
 _HOME = {name: mod for mod, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_HOME)
 
-
-def __getattr__(name):
-    if name in _HOME:
-        value = getattr(importlib.import_module(f"liplab.correction.{_HOME[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'liplab.correction' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_HOME))
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _HOME)

@@ -10,8 +10,9 @@ Meshes are selected by a ``which`` string (see :data:`MESH_PATHS`). Frames are
 0-based everywhere in the API; frame i is USD time code ``take.start + i``.
 """
 
-import importlib
 from typing import TYPE_CHECKING
+
+from liplab._lazy import lazy_exports
 
 if TYPE_CHECKING:  # what the lazy names below resolve to, for type checkers and the code keys' import closure
     from liplab.dataset.dataset import Dataset  # noqa: F401
@@ -25,14 +26,4 @@ _HOME = {"Dataset": "dataset", "natural_key": "meshio", "Subject": "subject", "A
          "MESH_PATHS": "take", "Take": "take", "mesh_path": "take"}
 __all__ = ["ASSET_KINDS", "MESH_PATHS", "Dataset", "Subject", "Take", "mesh_path", "natural_key"]
 
-
-def __getattr__(name):
-    if name in _HOME:
-        value = getattr(importlib.import_module(f"liplab.dataset.{_HOME[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'liplab.dataset' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_HOME))
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _HOME)
