@@ -22,6 +22,10 @@ def add_arguments(p):
     p.add_argument("--features", choices=("pca", "distances", "combined"), default="combined")
     p.add_argument("--rotation-compensation", action="store_true",
                    help="measure contour distances in model space with the head rotation undone (beyond the paper)")
+    p.add_argument("--centre", choices=("none", "subject"), default="none",
+                   help="subject: features minus each subject's feature centre (the median over its training "
+                        "takes, or over all its takes when it has none; monocular inputs only) — for a model "
+                        "applied to people it was not trained on (the GR regressor). Default none")
     p.add_argument("--sigma", type=float, nargs="*", default=None, help="RBF width(s) to try (default: a grid)")
     p.add_argument("--lam", type=float, nargs="*", default=None, help="ridge λ value(s) to try (default: a grid)")
     p.add_argument("--prototype-stride", type=int, nargs="*", default=None,
@@ -41,7 +45,7 @@ def run(args) -> int:
     with executor_of(args) as executor:      # one cluster for every stride's sweep
         report = run_train(args.dataset, Selection.of(args.subjects, args.takes), executor=executor,
                            overwrite=args.overwrite, out=args.out, regressor=args.regressor, feature_set=args.features,
-                           rotation_compensation=args.rotation_compensation, sigma=args.sigma, lam=args.lam,
+                           rotation_compensation=args.rotation_compensation, centre=args.centre, sigma=args.sigma, lam=args.lam,
                            prototype_stride=args.prototype_stride)
     info = report.info
     params = ", ".join(f"{k} = {v:g}" for k, v in info["params"].items())

@@ -9,7 +9,12 @@ reference ``Ĥ_ref``. Per take:
 * canonical truth ``Ĥ_f`` = the HQ mesh resampled through the embedding, rigidly aligned to
   ``Ĥ_ref`` on the stable (skull-attached) vertices, mapped to model space;
 * the correction layer ``y_f`` = 9 scalars per mouth-mask triangle of ``F_Ĥf F_Cf^-1`` (eq. 1);
-* the features ``f`` (:mod:`liplab.correction.model`) from ``C_f`` and the contour maps only.
+* the features ``f`` (:mod:`liplab.correction.model`) from ``C_f`` and the contour maps only;
+  optionally centred on the subject: minus the subject's *feature centre*, the median of its raw
+  features over its centre takes (:func:`centre_takes`; monocular inputs only, no truth). Like a
+  per-speaker mean normalization in speech recognition, it removes what is constant for a person
+  (lip thickness in the image, the tracker's person-specific expression bias), so a regressor
+  trained on other people transfers to a new one (the GR regressor).
 """
 
 from __future__ import annotations
@@ -64,6 +69,8 @@ class SubjectContext:
     H_ref_hat: np.ndarray | None = None    # (V, 3) resampled HQ reference, world
     hq_faces: np.ndarray | None = None
     iod_model: float = 1.0
+    #: feature centres (M,) of this subject, by extractor configuration (:func:`feature_centre`)
+    centres: dict = field(default_factory=dict)
 
     @property
     def has_correspondence(self) -> bool:
@@ -156,11 +163,10 @@ class TakeData:
     categories: list[str] = field(default_factory=list)
 
 
-def take_data(take, ctx: SubjectContext, fx, *, with_layer: bool = True,
-              reconstructor=None) -> TakeData:
-    """Features (and the correction layer when the take has a truth) of one take; ``fx`` is a fitted
-    :class:`liplab.correction.model.FeatureExtractor` (that module imports this one)."""
-    C, poses, tracked = canonical_tracker(take)
+def raw_features(take, ctx: SubjectContext, fx, C=None, poses=None, tracked=None) -> tuple[np.ndarray, np.ndarray]:
+    """(F, M) uncentred features of a take (NaN rows where not usable) and the (F,) usable flags."""
+    if C is None:
+        C, poses, tracked = canonical_tracker(take)
     inner = outer = camera = None
     if fx.needs_contours():
         inner, outer = read_contour_maps(take)
@@ -170,6 +176,49 @@ def take_data(take, ctx: SubjectContext, fx, *, with_layer: bool = True,
     X = fx.transform(ctx, C, poses, camera, inner, outer)
     valid = tracked & np.isfinite(X).all(axis=1)
     X[~valid] = np.nan
+    return X, valid
+
+
+def centre_takes(subject) -> list[str]:
+    """The takes a subject's feature centre is measured on: its training takes when the dataset's
+    manifest gives it any (every trained subject then has the same mix of phenomena), else every
+    take except the reference capture and detector-calibration takes."""
+    man = subject.dataset.manifest()
+    names = [t for _, t in man.takes_with("train", [subject.name])]
+    if names:
+        return names
+    skip = {"reference", "calibration"}
+    return [t for t in subject.takes()
+            if t != "reference" and getattr(man.takes.get((subject.name, t)), "role", None) not in skip]
+
+
+def feature_centre(subject, ctx: SubjectContext, fx) -> np.ndarray:
+    """(M,) the subject's feature centre for extractor ``fx``: the median of its raw features over
+    the usable frames of :func:`centre_takes` (cached in ``ctx.centres``). Monocular inputs only."""
+    key = fx.centre_key
+    if key not in ctx.centres:
+        names = centre_takes(subject)
+        rows = [X[v] for X, v in (raw_features(subject.take(t), ctx, fx) for t in names)]
+        X = np.concatenate(rows) if rows else np.zeros((0, fx.n_features))
+        if len(X) == 0:
+            raise InputError(f"subject {subject.name}: no tracked frames to centre the features on "
+                             f"(centre takes: {', '.join(names) or 'none'}); track its takes first")
+        ctx.centres[key] = np.median(X, axis=0)
+    return ctx.centres[key]
+
+
+def take_data(take, ctx: SubjectContext, fx, *, with_layer: bool = True,
+              reconstructor=None) -> TakeData:
+    """Features (and the correction layer when the take has a truth) of one take; ``fx`` is a fitted
+    :class:`liplab.correction.model.FeatureExtractor` (that module imports this one); with
+    ``fx.centre == "subject"`` minus the subject's :func:`feature_centre`."""
+    C, poses, tracked = canonical_tracker(take)
+    X, valid = raw_features(take, ctx, fx, C, poses, tracked)
+    if fx.centre == "subject":
+        if take.subject is None:
+            raise InputError(f"take {take.name}: subject-centred features need the take's subject (open it "
+                             "through its dataset)")
+        X = X - feature_centre(take.subject, ctx, fx)
     Y = None
     if with_layer:
         H = canonical_truth(take, ctx)

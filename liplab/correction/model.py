@@ -28,22 +28,35 @@ from liplab.tracking.model import FaceModel
 
 MODEL_KIND = "liplab-correction"
 REGRESSORS = ("rbf", "affine")
+#: feature centring: none, or minus the subject's feature centre (:func:`liplab.correction.data.feature_centre`)
+CENTRES = ("none", "subject")
 
 
 @dataclass
 class FeatureExtractor:
-    """Feature configuration of §5.1 (+ rotation compensation), fitted on the tracker model."""
+    """Feature configuration of §5.1 (+ rotation compensation), fitted on the tracker model.
+
+    ``centre``: ``"subject"`` subtracts the subject's feature centre from every feature vector
+    (done by :func:`liplab.correction.data.take_data`; :meth:`transform` gives raw features)."""
 
     feature_set: str = "combined"
     rotation_compensation: bool = False
     keep: float = 0.99
     reach_iod: float = 0.25
+    centre: str = "none"
     pca_: ShapePCA | None = None
     samples_: ContourSamples | None = None
 
     def __post_init__(self):
         if self.feature_set not in FEATURE_SETS:
             raise InputError(f"unknown feature set '{self.feature_set}'; valid: {', '.join(FEATURE_SETS)}")
+        if self.centre not in CENTRES:
+            raise InputError(f"unknown feature centring '{self.centre}'; valid: {', '.join(CENTRES)}")
+
+    @property
+    def centre_key(self) -> tuple:
+        """What a subject's feature centre depends on (besides the subject's data)."""
+        return (self.feature_set, bool(self.rotation_compensation), float(self.keep), float(self.reach_iod))
 
     def fit(self, model: FaceModel) -> "FeatureExtractor":
         if model.contour_field is None or model.contour_level is None:
@@ -87,14 +100,15 @@ class FeatureExtractor:
 
     def meta(self) -> dict:
         return {"feature_set": self.feature_set, "rotation_compensation": self.rotation_compensation,
-                "pca_keep": self.keep, "reach_iod": self.reach_iod}
+                "pca_keep": self.keep, "reach_iod": self.reach_iod, "centre": self.centre}
 
     @classmethod
     def from_arrays(cls, arrays: dict, meta: dict) -> "FeatureExtractor":
         import scipy.sparse as sp
 
         fx = cls(feature_set=meta["feature_set"], rotation_compensation=bool(meta["rotation_compensation"]),
-                 keep=float(meta["pca_keep"]), reach_iod=float(meta["reach_iod"]))
+                 keep=float(meta["pca_keep"]), reach_iod=float(meta["reach_iod"]),
+                 centre=str(meta.get("centre", "none")))
         fx.pca_ = ShapePCA(vertices=arrays["fx_pca_vertices"], components=arrays["fx_pca_components"],
                            energy=arrays["fx_pca_energy"])
         fx.samples_ = ContourSamples(on=sp.csr_matrix(arrays["fx_on"]), out=sp.csr_matrix(arrays["fx_out"]),
@@ -131,14 +145,17 @@ class CorrectionModel(BaseEstimator):
     A scikit-learn estimator: hyperparameters stored unchanged in ``__init__`` (``get_params``,
     ``set_params`` and ``clone`` from :class:`~sklearn.base.BaseEstimator`), validated in
     :meth:`fit`; fitted attributes end in ``_``. ``sigma`` and ``prototype_stride`` are used by the
-    RBF network only. Choosing them is :class:`LayerSearchCV`'s job.
+    RBF network only. Choosing them is :class:`LayerSearchCV`'s job. ``centre``: the features'
+    centring (:data:`CENTRES`; ``"subject"`` for a regressor that must transfer to new people).
     """
 
     def __init__(self, regressor: str = "rbf", feature_set: str = "combined", rotation_compensation: bool = False,
-                 sigma: float = 1.0, lam: float = 0.1, prototype_stride: int = 10, clip_frames: int = 20):
+                 sigma: float = 1.0, lam: float = 0.1, prototype_stride: int = 10, clip_frames: int = 20,
+                 centre: str = "none"):
         self.regressor = regressor
         self.feature_set = feature_set
         self.rotation_compensation = rotation_compensation
+        self.centre = centre
         self.sigma = sigma
         self.lam = lam
         self.prototype_stride = prototype_stride
@@ -149,10 +166,12 @@ class CorrectionModel(BaseEstimator):
             raise InputError(f"unknown regressor '{self.regressor}'; use rbf or affine")
         if self.feature_set not in FEATURE_SETS:
             raise InputError(f"unknown feature set '{self.feature_set}'; valid: {', '.join(FEATURE_SETS)}")
+        if self.centre not in CENTRES:
+            raise InputError(f"unknown feature centring '{self.centre}'; valid: {', '.join(CENTRES)}")
 
     def make_extractor(self, model: FaceModel) -> FeatureExtractor:
         self._check_params()
-        return FeatureExtractor(self.feature_set, self.rotation_compensation).fit(model)
+        return FeatureExtractor(self.feature_set, self.rotation_compensation, centre=self.centre).fit(model)
 
     def fit(self, data: list[TakeData], model: FaceModel, fx: FeatureExtractor | None = None) -> "CorrectionModel":
         """Fit on the valid frames of the takes ``data`` (features from ``fx``, made from ``model`` when
@@ -161,6 +180,8 @@ class CorrectionModel(BaseEstimator):
 
         self._check_params()
         self.extractor_ = fx or self.make_extractor(model)
+        if self.extractor_.centre != self.centre:
+            raise InputError(f"the feature extractor centres '{self.extractor_.centre}', the model '{self.centre}'")
         X, Y, groups = training_arrays(data, self.clip_frames)
         if self.regressor == "rbf":
             self.reg_ = regress.RBFNetwork(sigma=self.sigma, lam=self.lam, prototype_stride=int(self.prototype_stride))
@@ -223,7 +244,7 @@ class CorrectionModel(BaseEstimator):
         p = meta["params"]
         self = cls(meta["regressor"], meta["feature_set"], rotation_compensation=meta["rotation_compensation"],
                    sigma=float(p.get("sigma", 1.0)), lam=float(p["lam"]), prototype_stride=int(meta["prototype_stride"]),
-                   clip_frames=int(meta.get("clip_frames", 20)))
+                   clip_frames=int(meta.get("clip_frames", 20)), centre=str(meta.get("centre", "none")))
         self.extractor_ = FeatureExtractor.from_arrays(arrays, meta)
         kind = regress.RBFNetwork if meta["regressor"] == "rbf" else regress.AffineRegressor
         self.reg_ = kind.from_arrays(arrays, prefix="reg_")

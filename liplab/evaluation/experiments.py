@@ -2,8 +2,10 @@
 
 Regressor types (paper §6): **PS** person-specific (trained and tested on one subject, disjoint
 takes), **MS** multi-person (trained on the training subjects, tested on any of them), **GR**
-generalization (the test subject left out of training; for subjects never trained on, GR is the
-MS model). Models are cached under ``<dataset>/models/<name>.npz`` with a key of their recipe,
+generalization (the test subject left out of training; for subjects never trained on, the GR
+model trained on every training subject). GR models centre the features on each subject
+(:func:`liplab.correction.data.feature_centre`), so what is constant for a person does not have to
+transfer; PS and MS, which see the test subject in training, use the raw features. Models are cached under ``<dataset>/models/<name>.npz`` with a key of their recipe,
 the dataset's provenance and the code, so a rerun trains only what changed.
 """
 
@@ -28,6 +30,7 @@ class ModelSpec:
     feature_set: str = "combined"
     subjects: tuple = ()
     rotation_compensation: bool = False
+    centre: str = "none"
 
     def key(self, ds_key: str, code_key: str) -> str:
         return hashlib.sha256(json.dumps([asdict(self), ds_key, code_key], sort_keys=True).encode()).hexdigest()[:16]
@@ -58,7 +61,8 @@ def role_takes(ds, role: str, subjects=None) -> list[tuple[str, str]]:
 
 
 def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, ModelSpec]:
-    """PS per training subject, MS on all training subjects, GR leaving each one out."""
+    """PS per training subject, MS on all training subjects, GR leaving each one out (subject-centred
+    features) and ``gr:all`` (GR on every training subject: the GR model of subjects never trained on)."""
     subs = train_subjects(ds)
     if not subs:
         raise InputError(f"{ds.root}: no trainable subject has training takes (role train in the manifest)")
@@ -67,7 +71,10 @@ def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, 
         specs[f"ps:{s}"] = ModelSpec(f"ps_{s}_{regressor}_{feature_set}", regressor, feature_set, (s,))
         others = tuple(x for x in subs if x != s)
         if others:
-            specs[f"gr:{s}"] = ModelSpec(f"gr_no{s}_{regressor}_{feature_set}", regressor, feature_set, others)
+            specs[f"gr:{s}"] = ModelSpec(f"gr_no{s}_{regressor}_{feature_set}", regressor, feature_set, others,
+                                         centre="subject")
+    specs["gr:all"] = ModelSpec(f"gr_all_{regressor}_{feature_set}", regressor, feature_set, tuple(subs),
+                                centre="subject")
     return specs
 
 
@@ -116,29 +123,61 @@ class Experiment:
         self.primary_metric = "surface" if metric == "surface" or self.true_embedding is None else "true"
 
     # ------------------------------------------------------------------ data
-    def _extractor(self, feature_set: str, rotation_compensation: bool):
+    def _extractor(self, feature_set: str, rotation_compensation: bool, centre: str = "none"):
         from liplab.correction import FeatureExtractor
 
-        return FeatureExtractor(feature_set, rotation_compensation).fit(self.model)
+        return FeatureExtractor(feature_set, rotation_compensation, centre=centre).fit(self.model)
 
-    def train_data(self, subject: str, feature_set: str, rc: bool = False):
-        key = (subject, feature_set, rc)
+    def _seed_centre(self, subject: str, fx) -> None:
+        """Put the subject's feature centre for ``fx`` into its context, from the model cache
+        (``<models>/feature_centres/``, keyed by the dataset, the code and the extractor) or computed
+        and stored there: worker tasks then do not recompute it from the subject's centre takes."""
+        if fx.centre != "subject":
+            return
+        from liplab.correction import feature_centre, load_subject_context
+        from liplab.io_utils import atomic_path
+
+        ctx = self.contexts.get(subject)
+        if ctx is None:
+            ctx = self.contexts[subject] = load_subject_context(self.ds.subject(subject), self.model,
+                                                                need_correspondence=False)
+        if fx.centre_key in ctx.centres:
+            return
+        k = hashlib.sha1(json.dumps([subject, list(fx.centre_key), self.ds_key, self.code_key]).encode()).hexdigest()[:20]
+        f = self.models_dir / "feature_centres" / f"{subject}_{k}.npy"
+        if f.is_file():
+            try:
+                ctx.centres[fx.centre_key] = np.load(f, allow_pickle=False)
+                return
+            except (OSError, ValueError):
+                pass
+        c = feature_centre(self.ds.subject(subject), ctx, fx)
+        f.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(f) as tmp:
+            np.save(tmp, c, allow_pickle=False)
+
+    def train_data(self, subject: str, feature_set: str, rc: bool = False, centre: str = "none"):
+        key = (subject, feature_set, rc, centre)
         if key not in self._train_data:
             from liplab.correction import collect
 
             sub = self.ds.subject(subject)
+            fx = self._extractor(feature_set, rc, centre)
+            self._seed_centre(subject, fx)
             pairs = [(sub, t) for _, t in role_takes(self.ds, "train", [subject])]
-            self._train_data[key] = collect(self.ds, pairs, self._extractor(feature_set, rc), self.model,
-                                            contexts=self.contexts)
+            self._train_data[key] = collect(self.ds, pairs, fx, self.model, contexts=self.contexts)
         return self._train_data[key]
 
-    def test_data(self, subject: str, take: str, feature_set: str, rc: bool = False, *, with_layer: bool = True):
-        key = (subject, take, feature_set, rc)
+    def test_data(self, subject: str, take: str, feature_set: str, rc: bool = False, *, with_layer: bool = True,
+                  centre: str = "none"):
+        key = (subject, take, feature_set, rc, centre)
         if key not in self._test_data:
             from liplab.correction import collect
 
             sub = self.ds.subject(subject)
-            self._test_data[key] = collect(self.ds, [(sub, take)], self._extractor(feature_set, rc), self.model,
+            fx = self._extractor(feature_set, rc, centre)
+            self._seed_centre(subject, fx)
+            self._test_data[key] = collect(self.ds, [(sub, take)], fx, self.model,
                                            with_layer=with_layer and "GroundTruth" in sub.take(take).meshes(),
                                            contexts=self.contexts)[0]
         return self._test_data[key]
@@ -161,9 +200,12 @@ class Experiment:
                     return cm
             except InputError:
                 pass
-        data = [d for s in spec.subjects for d in self.train_data(s, spec.feature_set, spec.rotation_compensation)]
-        est = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation)
-        search = LayerSearchCV(est).fit(data, self.model, self._extractor(spec.feature_set, spec.rotation_compensation),
+        data = [d for s in spec.subjects
+                for d in self.train_data(s, spec.feature_set, spec.rotation_compensation, spec.centre)]
+        est = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation,
+                              centre=spec.centre)
+        search = LayerSearchCV(est).fit(data, self.model,
+                                        self._extractor(spec.feature_set, spec.rotation_compensation, spec.centre),
                                         executor=self.executor)
         cm = search.best_estimator_
         cm.save(path, overwrite=True, extra_meta={"cache_key": key, "spec": asdict(spec), "dataset": str(self.ds.root)})
@@ -195,7 +237,7 @@ class Experiment:
         from liplab.correction import canonical_tracker, corrected_meshes, write_corrected
 
         cm = self.get_model(spec)
-        td = self.test_data(subject, take, spec.feature_set, spec.rotation_compensation)
+        td = self.test_data(subject, take, spec.feature_set, spec.rotation_compensation, centre=spec.centre)
         tk = self.ds.subject(subject).take(take)
         C, poses, _ = canonical_tracker(tk)
         rec = self.reconstructor(self.contexts[subject], cm.face_mask_)

@@ -84,14 +84,19 @@ def load_protocol(name_or_path: str) -> dict:
 def model_for(method: str, subject: str, specs: dict) -> ModelSpec | None:
     """The model a learned method uses on a subject's takes: PS its own (None if it has no training
     takes), MS the multi-person one, GR the one trained without the subject (for subjects never
-    trained on, GR is the MS model); None for base and contour."""
+    trained on, ``gr:all``: GR trained on every training subject, or MS when the specs have no
+    ``gr:all``); None for base and contour."""
     if method == "ps":
         return specs.get(f"ps:{subject}")
     if method == "ms":
         return specs.get("ms")
     if method == "gr":
         ms = specs.get("ms")
-        return specs.get(f"gr:{subject}", ms if ms is not None and subject not in ms.subjects else None)
+        if f"gr:{subject}" in specs:
+            return specs[f"gr:{subject}"]
+        if ms is not None and subject in ms.subjects:
+            return None
+        return specs.get("gr:all", ms)
     if method in ("base", "contour"):
         return None
     raise InputError(f"unknown method {method!r}; use base, contour, ps, ms, gr")
