@@ -90,6 +90,8 @@ class StageRunner:
         self.seconds: dict[str, float] = {}
         self.cached: dict[str, bool] = {}
         self.peak_bytes: dict[str, int] = {}
+        #: measured parts of the time outside the stages (seconds), for the report's overhead row
+        self.overhead: dict[str, float] = {}
 
     def key(self, st: Stage) -> str:
         h = hashlib.sha256()
@@ -98,13 +100,17 @@ class StageRunner:
         return h.hexdigest()[:20]
 
     def run(self, st: Stage):
+        tk = time.perf_counter()
         k = self.key(st)
         marker = self.marker_dir / f"{st.name}.json"
+        done = {}
         if marker.exists():
             try:
                 done = json.loads(marker.read_text())
             except ValueError:
                 done = {}
+        self.overhead["cache keys"] = self.overhead.get("cache keys", 0.0) + time.perf_counter() - tk
+        if done:
             if done.get("key") == k:
                 self.keys[st.name] = k
                 self.seconds[st.name] = float(done.get("seconds", 0.0))
@@ -263,8 +269,11 @@ def write_readme(reports: Path, runner: StageRunner, dataset: Path, wall: float,
         gib = runner.peak_bytes.get(k, 0) / 2 ** 30
         lines.append(f"| {k} | {v:.0f} | {gib:.2f} | {'cached (from an earlier run)' if runner.cached.get(k) else ''} |")
     ran = sum(v for k, v in runner.seconds.items() if not runner.cached.get(k))
+    parts = dict(runner.overhead)
+    parts["other (stage set-up, dataset opens, this report)"] = max(0.0, wall - ran - sum(parts.values()))
+    detail = " · ".join(f"{k} {v:.1f} s" for k, v in parts.items()) if runner.overhead else ""
     lines += [f"| between stages (process start, imports, cluster start, cache keys, dataset opens) | "
-              f"{wall - ran:.0f} | | |",
+              f"{wall - ran:.0f} | |{' ' + detail if detail else ''} |",
               f"| total (this run, from process start) | {wall:.0f} | "
               f"{max(runner.peak_bytes.values(), default=0) / 2 ** 30:.2f} | |", ""]
     return atomic_write_text(reports / "README.md", "\n".join(lines))
@@ -290,8 +299,14 @@ def reproduce(*, dataset: Path | None = None, profile: str = "default", reports:
         raise InputError(f"{dataset} is not a liplab dataset")
     reports.mkdir(parents=True, exist_ok=True)
     runner = StageRunner(dataset.parent / f".{dataset.name}.stages" if generate else dataset / ".liplab-stages")
-    with Executor(workers, scheduler) as executor:
+    runner.overhead["process start and imports"] = time.perf_counter() - t0
+    executor = Executor(workers, scheduler)
+    tc = time.perf_counter()
+    with executor:
+        runner.overhead["cluster start"] = time.perf_counter() - tc
         for st in main_job(dataset, reports, profile=profile, recipe=recipe_path(), executor=executor,
                            generate=generate):
             runner.run(st)
+        tc = time.perf_counter()
+    runner.overhead["cluster shutdown"] = time.perf_counter() - tc
     return write_readme(reports, runner, dataset, time.perf_counter() - t0, profile)

@@ -100,6 +100,10 @@ def test_readme_reports_the_time_between_stages(tmp_path):
     runner.cached.update({"synth": True, "inpaint": False})
     runner.peak_bytes.update({"synth": 2 ** 30, "inpaint": 2 ** 30})
     text = pipeline.write_readme(tmp_path, runner, tmp_path / "ds", 14.4, "quick").read_text()
-    assert "| between stages (process start, imports, cluster start, cache keys, dataset opens) | 4 |" in text
+    assert "| between stages (process start, imports, cluster start, cache keys, dataset opens) | 4 | | |" in text
+    runner.overhead.update({"process start and imports": 1.5, "cluster start": 2.0})
+    text = pipeline.write_readme(tmp_path, runner, tmp_path / "ds", 14.4, "quick").read_text()
+    assert ("| 4 | | process start and imports 1.5 s · cluster start 2.0 s · other (stage set-up, dataset opens, "
+            "this report) 0.9 s |") in text
     assert "| total (this run, from process start) | 14 | 1.00 | |" in text
     assert "| synth | 100 | 1.00 | cached (from an earlier run) |" in text
