@@ -52,7 +52,9 @@ class TaskFailures(LiplabError):
 class Executor:
     """Runs :class:`Task` lists in-process (default) or on a Dask cluster.
 
-    A context manager; entering it starts (or connects to) the cluster, and it may be entered
+    A context manager; entering it connects to ``scheduler`` or starts a local cluster (in the
+    background: the first call that needs it waits for it, so in-process work done first overlaps
+    the workers' start-up), and it may be entered
     again while open (nested stages share one cluster; it is closed when the outermost ``with``
     ends). :meth:`run` enters it itself when needed, so ``Executor(2).run(tasks, desc=...)``
     works too (one cluster per call).
@@ -67,6 +69,7 @@ class Executor:
         self._client = None
         self._cluster = None
         self._depth = 0
+        self._starting = None          # (thread, error box) while a local cluster starts in the background
 
     @property
     def distributed(self) -> bool:
@@ -74,14 +77,43 @@ class Executor:
 
     def __enter__(self):
         self._depth += 1
-        if self.distributed and self._client is None:
-            try:
-                self._connect()
-            except BaseException:
-                self._depth -= 1
-                self._close()
-                raise
+        if self.distributed and self._client is None and self._starting is None:
+            if self.scheduler:          # an address: connect now, so a wrong one fails before any work
+                try:
+                    self._connect()
+                except BaseException:
+                    self._depth -= 1
+                    self._close()
+                    raise
+            else:
+                # A local cluster takes seconds to start (worker processes import numpy and liplab): start it
+                # in the background, so the caller's in-process work overlaps it; the first call that needs
+                # the cluster waits for it (:meth:`_ready`) and re-raises what went wrong.
+                import threading
+
+                box: list = []
+
+                def start():
+                    try:
+                        self._connect()
+                    except BaseException as err:  # noqa: BLE001 - re-raised in the caller's thread
+                        box.append(err)
+
+                t = threading.Thread(target=start, name="liplab-cluster-start", daemon=True)
+                self._starting = (t, box)
+                t.start()
         return self
+
+    def _ready(self) -> None:
+        """Wait for a cluster started in the background; raise its start-up error here."""
+        if self._starting is None:
+            return
+        t, box = self._starting
+        t.join()
+        self._starting = None
+        if box:
+            self._close()
+            raise box[0]
 
     def _connect(self) -> None:
         from distributed import Client, LocalCluster
@@ -129,6 +161,9 @@ class Executor:
             self._close()
 
     def _close(self) -> None:
+        if self._starting is not None:      # never leave a half-started cluster behind
+            self._starting[0].join()
+            self._starting = None
         if self._client is not None:
             self._client.close()
         if self._cluster is not None:
@@ -138,6 +173,7 @@ class Executor:
     @property
     def n_workers(self) -> int:
         """Workers that run the tasks: 1 in-process, else the cluster's current worker count."""
+        self._ready()
         if self._client is None:
             return self.workers or 1
         return len(self._client.scheduler_info().get("workers", {})) or 1
@@ -145,6 +181,7 @@ class Executor:
     @property
     def client(self):
         """The ``distributed.Client`` while the executor is open on a cluster, else None."""
+        self._ready()
         return self._client
 
     def scatter(self, obj):
@@ -152,6 +189,7 @@ class Executor:
         ``obj`` itself. Pass the result in :attr:`Task.args`; call inside ``with executor:``."""
         if not self.distributed:
             return obj
+        self._ready()
         if self._client is None:
             raise LiplabError("Executor.scatter needs an open executor (use `with executor:`)")
         return self._client.scatter(obj, broadcast=True, hash=False)
@@ -182,6 +220,7 @@ class Executor:
     def _run_distributed(self, tasks: list[Task], desc: str, results: list, failed: list) -> None:
         from distributed import as_completed
 
+        self._ready()
         run = f"{os.getpid()}-{next(_RUNS)}"      # unique keys: a rerun never picks up an older result
         futures = {}
         for i, t in enumerate(tasks):
