@@ -16,6 +16,7 @@ options or an upstream result changed.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import platform
@@ -93,22 +94,44 @@ class StageRunner:
         #: measured parts of the time outside the stages (seconds), for the report's overhead row
         self.overhead: dict[str, float] = {}
 
-    def key(self, st: Stage) -> str:
+    @staticmethod
+    def _key(st: Stage, keys: dict[str, str]) -> str:
         h = hashlib.sha256()
-        h.update(json.dumps([st.name, st.params, code_key(*st.code), [self.keys[d] for d in st.deps]],
+        h.update(json.dumps([st.name, st.params, code_key(*st.code), [keys[d] for d in st.deps]],
                             sort_keys=True, default=str).encode())
         return h.hexdigest()[:20]
+
+    def key(self, st: Stage) -> str:
+        return self._key(st, self.keys)
+
+    def _marker(self, st: Stage) -> dict:
+        marker = self.marker_dir / f"{st.name}.json"
+        if not marker.exists():
+            return {}
+        try:
+            return json.loads(marker.read_text())
+        except ValueError:
+            return {}
+
+    def outdated(self, stages: list[Stage]) -> list[str]:
+        """Names of the stages a run would execute (key unlike its marker's), in order; runs nothing.
+        A key depends only on code, options and upstream keys, never on results, so the whole plan
+        is known before the first stage starts."""
+        tk = time.perf_counter()
+        keys: dict[str, str] = {}
+        out = []
+        for st in stages:
+            keys[st.name] = self._key(st, keys)
+            if self._marker(st).get("key") != keys[st.name]:
+                out.append(st.name)
+        self.overhead["cache keys"] = self.overhead.get("cache keys", 0.0) + time.perf_counter() - tk
+        return out
 
     def run(self, st: Stage):
         tk = time.perf_counter()
         k = self.key(st)
+        done = self._marker(st)
         marker = self.marker_dir / f"{st.name}.json"
-        done = {}
-        if marker.exists():
-            try:
-                done = json.loads(marker.read_text())
-            except ValueError:
-                done = {}
         self.overhead["cache keys"] = self.overhead.get("cache keys", 0.0) + time.perf_counter() - tk
         if done:
             if done.get("key") == k:
@@ -301,11 +324,16 @@ def reproduce(*, dataset: Path | None = None, profile: str = "default", reports:
     runner = StageRunner(dataset.parent / f".{dataset.name}.stages" if generate else dataset / ".liplab-stages")
     runner.overhead["process start and imports"] = time.perf_counter() - t0
     executor = Executor(workers, scheduler)
+    stages = main_job(dataset, reports, profile=profile, recipe=recipe_path(), executor=executor, generate=generate)
+    todo = runner.outdated(stages)
+    if not todo:
+        log("every stage is up to date: nothing to run (no cluster started)")
+    # a local cluster starts in the background (liplab.parallel.Executor): a stage that needs it
+    # before it is up waits for it inside its own time
     tc = time.perf_counter()
-    with executor:
+    with executor if todo else contextlib.nullcontext():
         runner.overhead["cluster start"] = time.perf_counter() - tc
-        for st in main_job(dataset, reports, profile=profile, recipe=recipe_path(), executor=executor,
-                           generate=generate):
+        for st in stages:
             runner.run(st)
         tc = time.perf_counter()
     runner.overhead["cluster shutdown"] = time.perf_counter() - tc

@@ -37,8 +37,11 @@ def test_cache_reruns_exactly_the_stages_a_change_affects(tmp_path, monkeypatch)
 
     def run(**kw):
         runner = StageRunner(tmp_path / "markers")
+        plan = runner.outdated(stages(**kw))         # the plan, known before anything runs ...
+        n = len(calls)
         for st in stages(**kw):
             runner.run(st)
+        assert calls[n:] == plan                      # ... is exactly what runs
         return runner
 
     run()
@@ -76,6 +79,7 @@ def test_reproduce_quick_end_to_end_and_resume(tmp_path):
         assert (tmp_path / "rep" / f).is_file(), f
     again = subprocess.run(cmd, cwd=tmp_path, env=env, check=True, capture_output=True, text=True, timeout=600)
     assert again.stderr.count("up to date (cached") >= 8 and "running" not in again.stderr
+    assert "no cluster started" in again.stderr and "Dask cluster" not in again.stderr
 
 
 @pytest.mark.slow
