@@ -25,8 +25,10 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
-def _imports_of(path: Path, module: str) -> set[str]:
-    """liplab modules a source file imports (module level and inside functions), resolved to files."""
+@functools.lru_cache(maxsize=None)
+def _imports_of(path: Path, module: str) -> frozenset[str]:
+    """liplab modules a source file imports (module level and inside functions), resolved to files.
+    Parsed once per process (closures overlap: the stages' closures visit ~600 modules, ~170 files)."""
     tree = ast.parse(path.read_text(), filename=str(path))
     pkg = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
     out = set()
@@ -50,7 +52,7 @@ def _imports_of(path: Path, module: str) -> set[str]:
                 for k in range(1, len(parts) + 1):
                     if _module_file(".".join(parts[:k])) is not None:
                         out.add(".".join(parts[:k]))
-    return out
+    return frozenset(out)
 
 
 @functools.lru_cache(maxsize=None)
