@@ -164,9 +164,16 @@ def recipe_path() -> Path:
     return recipe("default")
 
 
-def main_job(dataset: Path, reports: Path, *, profile: str, recipe: Path, executor, generate: bool) -> list[Stage]:
-    """The stages of the main job, in order."""
+def main_job(dataset: Path, reports: Path, *, profile: str, recipe: Path, executor, generate: bool,
+             keys: dict[str, str] | None = None) -> list[Stage]:
+    """The stages of the main job, in order. ``keys``: the stage keys of the run (``StageRunner.keys``,
+    filled as stages run), read by the protocols stage to tell its model cache what it was trained on."""
     from liplab import stages as S
+
+    keys = {} if keys is None else keys
+
+    def upstream_key(names) -> str:
+        return hashlib.sha256(json.dumps([keys.get(n) for n in names]).encode()).hexdigest()[:20]
 
     out = []
     if generate:
@@ -189,7 +196,8 @@ def main_job(dataset: Path, reports: Path, *, profile: str, recipe: Path, execut
         Stage("contour_baseline", lambda: S.run_baseline(dataset, overwrite=True),
               ("liplab.evaluation.contour_baseline",), deps=("track", "contours", "correspond"),
               what="model-based Contour baseline"),
-        Stage("protocols", lambda: S.run_evaluate(dataset, executor=executor, reports=reports),
+        Stage("protocols", lambda: S.run_evaluate(dataset, executor=executor, reports=reports,
+                                                  inputs_key=upstream_key(("contours", "correspond", "contour_baseline"))),
               ("liplab.evaluation.protocols", "liplab.evaluation.ladder"), {"reports": str(reports)},
               deps=("contours", "correspond", "contour_baseline"), what="train PS/MS/GR and run every protocol"),
         Stage("figures", lambda: make_figures(dataset, reports), ("liplab.evaluation.figures", "liplab.evaluation.protocols"),
@@ -324,7 +332,8 @@ def reproduce(*, dataset: Path | None = None, profile: str = "default", reports:
     runner = StageRunner(dataset.parent / f".{dataset.name}.stages" if generate else dataset / ".liplab-stages")
     runner.overhead["process start and imports"] = time.perf_counter() - t0
     executor = Executor(workers, scheduler)
-    stages = main_job(dataset, reports, profile=profile, recipe=recipe_path(), executor=executor, generate=generate)
+    stages = main_job(dataset, reports, profile=profile, recipe=recipe_path(), executor=executor, generate=generate,
+                      keys=runner.keys)
     todo = runner.outdated(stages)
     if not todo:
         log("every stage is up to date: nothing to run (no cluster started)")

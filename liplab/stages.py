@@ -302,15 +302,32 @@ def run_correct(dataset, selection: Selection | None = None, *, executor=None, o
 
 
 def run_evaluate(dataset, selection: Selection | None = None, *, executor=None, overwrite: bool = False,
-                 protocols=("all",), reports="reports", retrain: bool = False) -> StageReport:
-    """§6: evaluation protocols (``evaluation/*.toml``): tables and figures in ``reports``."""
+                 protocols=("all",), reports="reports", retrain: bool = False,
+                 inputs_key: str | None = None) -> StageReport:
+    """§6: evaluation protocols (``evaluation/*.toml``): tables and figures in ``reports``.
+
+    ``inputs_key``: a key of the upstream results the models are trained on (the pipeline passes the
+    keys of the stages this one depends on). The model cache is keyed by the dataset's recipe and the
+    code only, so when the key differs from the one the cache was built with (a tracker change reran
+    tracking, say) every model and feature centre is rebuilt rather than reused."""
+    import shutil
+
     from liplab.dataset import Dataset
     from liplab.evaluation.experiments import Experiment
     from liplab.evaluation.protocols import ProtocolSkipped, protocol_names, run as run_protocol
+    from liplab.io_utils import atomic_write_text
+    from liplab.log import log
 
     ds = Dataset.open(dataset)
     names = protocol_names() if list(protocols) == ["all"] else list(protocols)
     rows = []
+    stamp = Path(ds.root) / "models" / "inputs_key.txt"
+    changed = inputs_key is not None and (stamp.read_text().strip() if stamp.is_file() else None) != inputs_key
+    if changed:
+        if not retrain and any(stamp.parent.glob("*.npz")):
+            log(f"the models in {stamp.parent} may be trained on other upstream results: retraining them")
+            retrain = True
+        shutil.rmtree(stamp.parent / "feature_centres", ignore_errors=True)
     with _Timer() as t:
         exp = Experiment(ds, force=retrain, executor=executor if executor is not None and executor.distributed
                          else None)
@@ -321,6 +338,8 @@ def run_evaluate(dataset, selection: Selection | None = None, *, executor=None, 
                 rows.append(TakeRow("*", n, "written", 0, time.perf_counter() - t0, detail=str(path)))
             except ProtocolSkipped as why:
                 rows.append(TakeRow("*", n, "skipped", 0, time.perf_counter() - t0, detail=f"{n}: skipped ({why})"))
+    if inputs_key is not None:       # only after every protocol ran: an interrupted run retrains again
+        atomic_write_text(stamp, inputs_key + "\n")
     return StageReport("evaluate", rows, t.seconds, info={"reports": str(reports)}, unit="report")
 
 

@@ -152,3 +152,25 @@ def test_evaluate_protocol_and_bad_subjects(tracked, tmp_path, cli):
     assert code == 2 and "S9" in err
     code, _, err = cli("evaluate", "table99", "--dataset", tracked)
     assert code == 2 and "not found" in err
+
+
+def test_model_cache_is_rebuilt_when_upstream_results_change(tracked, tmp_path, capsys):
+    """The protocols' model cache is keyed by recipe and code; the pipeline also tells it which
+    upstream results it was trained on, and a change (e.g. tracking rerun) retrains the models."""
+    from liplab.stages import run_evaluate
+
+    proto = tmp_path / "mini.toml"
+    proto.write_text('protocol = "table1"\ntitle = "mini"\ntest_subjects = ["S1"]\nmethods = ["base", "ms"]\n')
+    model = tracked / "models" / "ms_rbf_combined.npz"
+
+    def run(key):
+        run_evaluate(tracked, protocols=[str(proto)], reports=tmp_path / "rep", inputs_key=key)
+        return model.stat().st_mtime_ns
+
+    first = run("upstream-a")
+    assert (tracked / "models" / "inputs_key.txt").read_text().strip() == "upstream-a"
+    capsys.readouterr()
+    assert run("upstream-a") == first                        # same upstream: the cached model is reused
+    assert "retraining" not in capsys.readouterr().err
+    assert run("upstream-b") != first                        # upstream changed: retrained
+    assert "retraining" in capsys.readouterr().err
