@@ -26,8 +26,8 @@ if TYPE_CHECKING:  # what the lazy names below resolve to, for type checkers and
 _EXPORTS = {
     "correspond": ("correspond_subject", "reference_landmarks"),
     "data": ("MONO", "SubjectContext", "TakeData", "canonical_tracker", "canonical_truth", "centre_takes", "collect",
-             "face_mask", "feature_centre", "load_face_model", "raw_features", "load_subject_context", "neutral_shape", "read_contour_maps", "stable_vertices",
-             "take_data", "tracker_identity", "truth_world"),
+             "face_mask", "feature_centre", "load_face_model", "load_subject_context", "neutral_shape",
+             "raw_features", "read_contour_maps", "stable_vertices", "take_data", "tracker_identity", "truth_world"),
     "model": ("MODEL_KIND", "CorrectionModel", "FeatureExtractor", "LayerSearchCV"),
     "stage": ("correct", "correct_take", "correct_take_task", "corrected_meshes", "make_reconstructor", "train",
               "write_corrected"),

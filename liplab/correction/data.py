@@ -192,13 +192,15 @@ def centre_takes(subject) -> list[str]:
             if t != "reference" and getattr(man.takes.get((subject.name, t)), "role", None) not in skip]
 
 
-def feature_centre(subject, ctx: SubjectContext, fx) -> np.ndarray:
+def feature_centre(subject, ctx: SubjectContext, fx, known: dict | None = None) -> np.ndarray:
     """(M,) the subject's feature centre for extractor ``fx``: the median of its raw features over
-    the usable frames of :func:`centre_takes` (cached in ``ctx.centres``). Monocular inputs only."""
+    the usable frames of :func:`centre_takes` (cached in ``ctx.centres``). Monocular inputs only.
+    ``known``: {take name: (X, valid)} raw features already computed (not computed again)."""
     key = fx.centre_key
     if key not in ctx.centres:
         names = centre_takes(subject)
-        rows = [X[v] for X, v in (raw_features(subject.take(t), ctx, fx) for t in names)]
+        known = known or {}
+        rows = [X[v] for X, v in (known[t] if t in known else raw_features(subject.take(t), ctx, fx) for t in names)]
         X = np.concatenate(rows) if rows else np.zeros((0, fx.n_features))
         if len(X) == 0:
             raise InputError(f"subject {subject.name}: no tracked frames to centre the features on "

@@ -5,12 +5,14 @@ takes), **MS** multi-person (trained on the training subjects, tested on any of 
 generalization (the test subject left out of training; for subjects never trained on, the GR
 model trained on every training subject). GR models centre the features on each subject
 (:func:`liplab.correction.data.feature_centre`), so what is constant for a person does not have to
-transfer; PS and MS, which see the test subject in training, use the raw features. Models are cached under ``<dataset>/models/<name>.npz`` with a key of their recipe,
-the dataset's provenance and the code, so a rerun trains only what changed.
+transfer; PS and MS, which see the test subject in training, use the raw features. Models are
+cached under ``<dataset>/models/<name>.npz`` with a key of their recipe, the dataset's provenance
+and the code, so a rerun trains only what changed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import asdict, dataclass
@@ -128,12 +130,11 @@ class Experiment:
 
         return FeatureExtractor(feature_set, rotation_compensation, centre=centre).fit(self.model)
 
-    def _seed_centre(self, subject: str, fx) -> None:
-        """Put the subject's feature centre for ``fx`` into its context, from the model cache
+    def _centre(self, subject: str, fx) -> np.ndarray:
+        """The subject's feature centre for ``fx`` (in its context), from the model cache
         (``<models>/feature_centres/``, keyed by the dataset, the code and the extractor) or computed
-        and stored there: worker tasks then do not recompute it from the subject's centre takes."""
-        if fx.centre != "subject":
-            return
+        (from the raw training features already assembled, when they are) and stored there: worker
+        tasks then do not recompute it from the subject's centre takes."""
         from liplab.correction import feature_centre, load_subject_context
         from liplab.io_utils import atomic_path
 
@@ -142,42 +143,58 @@ class Experiment:
             ctx = self.contexts[subject] = load_subject_context(self.ds.subject(subject), self.model,
                                                                 need_correspondence=False)
         if fx.centre_key in ctx.centres:
-            return
+            return ctx.centres[fx.centre_key]
         k = hashlib.sha1(json.dumps([subject, list(fx.centre_key), self.ds_key, self.code_key]).encode()).hexdigest()[:20]
         f = self.models_dir / "feature_centres" / f"{subject}_{k}.npy"
         if f.is_file():
             try:
                 ctx.centres[fx.centre_key] = np.load(f, allow_pickle=False)
-                return
+                return ctx.centres[fx.centre_key]
             except (OSError, ValueError):
                 pass
-        c = feature_centre(self.ds.subject(subject), ctx, fx)
+        raw = self._train_data.get((subject, fx.feature_set, fx.rotation_compensation, "none"), [])
+        c = feature_centre(self.ds.subject(subject), ctx, fx, known={d.take: (d.X, d.valid) for d in raw})
         f.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(f) as tmp:
             np.save(tmp, c, allow_pickle=False)
+        return c
+
+    def _centred(self, subject: str, data: list, feature_set: str, rc: bool, centre: str) -> list:
+        """``data`` (raw-feature TakeData of one subject) with the features centred as ``centre`` says:
+        the same arrays :func:`liplab.correction.take_data` gives with a centring extractor, without
+        computing the features and layers a second time."""
+        if centre == "none":
+            return data
+        c = self._centre(subject, self._extractor(feature_set, rc, centre))
+        return [dataclasses.replace(d, X=d.X - c) for d in data]
 
     def train_data(self, subject: str, feature_set: str, rc: bool = False, centre: str = "none"):
         key = (subject, feature_set, rc, centre)
         if key not in self._train_data:
+            if centre != "none":
+                raw = self.train_data(subject, feature_set, rc)
+                self._train_data[key] = self._centred(subject, raw, feature_set, rc, centre)
+                return self._train_data[key]
             from liplab.correction import collect
 
             sub = self.ds.subject(subject)
-            fx = self._extractor(feature_set, rc, centre)
-            self._seed_centre(subject, fx)
             pairs = [(sub, t) for _, t in role_takes(self.ds, "train", [subject])]
-            self._train_data[key] = collect(self.ds, pairs, fx, self.model, contexts=self.contexts)
+            self._train_data[key] = collect(self.ds, pairs, self._extractor(feature_set, rc), self.model,
+                                            contexts=self.contexts)
         return self._train_data[key]
 
     def test_data(self, subject: str, take: str, feature_set: str, rc: bool = False, *, with_layer: bool = True,
                   centre: str = "none"):
         key = (subject, take, feature_set, rc, centre)
         if key not in self._test_data:
+            if centre != "none":
+                raw = self.test_data(subject, take, feature_set, rc, with_layer=with_layer)
+                self._test_data[key] = self._centred(subject, [raw], feature_set, rc, centre)[0]
+                return self._test_data[key]
             from liplab.correction import collect
 
             sub = self.ds.subject(subject)
-            fx = self._extractor(feature_set, rc, centre)
-            self._seed_centre(subject, fx)
-            self._test_data[key] = collect(self.ds, [(sub, take)], fx, self.model,
+            self._test_data[key] = collect(self.ds, [(sub, take)], self._extractor(feature_set, rc), self.model,
                                            with_layer=with_layer and "GroundTruth" in sub.take(take).meshes(),
                                            contexts=self.contexts)[0]
         return self._test_data[key]
