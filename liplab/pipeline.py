@@ -250,6 +250,8 @@ def make_figures(dataset: Path, reports: Path) -> None:
                             float(T.iloc[0]) if len(T) else None)
     if (reports / "rotation.csv").exists():
         figures.rotation_curves(pd.read_csv(reports / "rotation.csv"), reports / "rotation.png")
+    if (reports / "learning_curve.csv").exists():
+        figures.learning_curve(pd.read_csv(reports / "learning_curve.csv"), reports / "learning_curve.png")
 
 
 REPORT_FILES = {
@@ -265,6 +267,8 @@ REPORT_FILES = {
               "category; `correct --ood-fallback` at the CV threshold (figure ood.png)",
     "ladder.md": "Diagnosis ladder: oracle targets, oracle features, a constant floor, Ours; the registration error",
     "contour_variants.md": "Contour baseline variants (pose free, generic regularized, inner-lip landmarks) beside Base",
+    "learning_curve.md": "Learning curve: MS error vs the number of training frames, every metric (figure "
+                         "learning_curve.png)",
     "rotation.md": "Head rotation: Ours with and without rotation compensation vs yaw/pitch angle (figure rotation.png)",
     "front_end.md": "Front end: inpainting PSNR/SSIM, contour F-measures, tracker error",
     "synth.md": "The synthetic world: generation time per stage, the tracker's representational floor",
@@ -275,6 +279,7 @@ REPORT_FILES = {
     "side_views.png": "Side views of rolling and protrusion frames (Fig. 11/13 style)",
     "smoothing.png": "Error against jitter of every smoothing candidate per group",
     "ood.png": "OOD score against the correction's gain per frame",
+    "learning_curve.png": "MS error against the number of training frames, Base as a band",
     "rotation.png": "Error vs head yaw and pitch, Base | Ours | Ours with rotation compensation",
 }
 

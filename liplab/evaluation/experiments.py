@@ -33,9 +33,36 @@ class ModelSpec:
     subjects: tuple = ()
     rotation_compensation: bool = False
     centre: str = "none"
+    #: share of each training take's clips used (the learning curve); 1.0 = all of them
+    fraction: float = 1.0
 
     def key(self, ds_key: str, code_key: str) -> str:
-        return hashlib.sha256(json.dumps([asdict(self), ds_key, code_key], sort_keys=True).encode()).hexdigest()[:16]
+        d = asdict(self)
+        if d["fraction"] == 1.0:     # the key of a full-data model is what it was before fractions existed
+            del d["fraction"]
+        return hashlib.sha256(json.dumps([d, ds_key, code_key], sort_keys=True).encode()).hexdigest()[:16]
+
+
+def subsample_clips(data: list, fraction: float, clip_frames: int = 20) -> list:
+    """``data`` (TakeData) keeping ``fraction`` of each take's clips of ``clip_frames`` consecutive
+    frames (at least one), whole clips in time order. The clips are a seeded permutation of the take's
+    (seeded by subject and take name), so a smaller fraction's clips are a subset of a larger one's."""
+    import zlib
+
+    if not 0.0 < fraction <= 1.0:
+        raise InputError(f"training fraction must be in (0, 1], got {fraction}")
+    if fraction == 1.0:
+        return data
+    out = []
+    for d in data:
+        n = len(d.X)
+        clips = -(-n // clip_frames)
+        rng = np.random.default_rng(zlib.crc32(f"{d.subject}/{d.take}".encode()))
+        keep = np.sort(rng.permutation(clips)[:max(1, int(round(fraction * clips)))])
+        rows = np.flatnonzero(np.isin(np.arange(n) // clip_frames, keep))
+        out.append(dataclasses.replace(d, X=d.X[rows], Y=None if d.Y is None else d.Y[rows], valid=d.valid[rows],
+                                       categories=[d.categories[i] for i in rows] if d.categories else []))
+    return out
 
 
 def load_true_embedding(ds, n_vertices: int):
@@ -217,8 +244,9 @@ class Experiment:
                     return cm
             except InputError:
                 pass
-        data = [d for s in spec.subjects
-                for d in self.train_data(s, spec.feature_set, spec.rotation_compensation, spec.centre)]
+        data = subsample_clips([d for s in spec.subjects
+                                for d in self.train_data(s, spec.feature_set, spec.rotation_compensation, spec.centre)],
+                               spec.fraction)
         est = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation,
                               centre=spec.centre)
         search = LayerSearchCV(est).fit(data, self.model,

@@ -246,3 +246,27 @@ def rotation_curves(table: pd.DataFrame, path: Path) -> Path:
     axs[0][-1].legend(fontsize=8)
     fig.suptitle("Error vs head rotation (outdoor-like re-filmed test frames)")
     return _save(fig, path)
+
+
+def learning_curve(table: pd.DataFrame, path: Path) -> Path:
+    """MS error (primary metric, 95% bootstrap interval) against the number of training frames, with
+    Base as a horizontal band (the ``learning_curve`` protocol's ``all`` section)."""
+    plt = _plt()
+    t = table[table["section"] == "all"]
+    base = t[t["method"] == "base"].iloc[0]
+    r = t[t["method"] != "base"].sort_values("train_frames")
+    fig, ax = plt.subplots(figsize=(5.6, 3.8))
+    ax.axhspan(base["ci95_lo_cm"], base["ci95_hi_cm"], color="0.85")
+    ax.axhline(base["mean_cm"], color="0.4", lw=1, label="Base (tracker)")
+    ax.errorbar(r["train_frames"], r["mean_cm"], yerr=[r["mean_cm"] - r["ci95_lo_cm"], r["ci95_hi_cm"] - r["mean_cm"]],
+                marker="o", capsize=3, label="Ours (MS)")
+    for _, row in r.iterrows():
+        ax.annotate(f"{row['fraction']:.0%}", (row["train_frames"], row["mean_cm"]), textcoords="offset points",
+                    xytext=(4, 6), fontsize=8)
+    ax.set_xlabel("training frames")
+    ax.set_ylabel("lip error (cm, primary metric)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.suptitle("Learning curve: MS error on the test takes vs training set size")
+    return _save(fig, path)

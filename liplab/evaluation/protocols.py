@@ -21,6 +21,7 @@ from liplab.evaluation import ladder  # noqa: F401  (registers the ladder protoc
 from liplab.evaluation import temporal  # noqa: F401  (registers the temporal and ood protocols)
 from liplab.evaluation import contour_variants  # noqa: F401  (registers the contour_variants protocol)
 from liplab.evaluation import rotation  # noqa: F401  (registers the rotation protocol)
+from liplab.evaluation import learning_curve  # noqa: F401  (registers the learning_curve protocol)
 from liplab.evaluation.experiments import Experiment, ModelSpec, standard_specs, test_takes
 from liplab.evaluation.registry import (METHOD_LABELS, PROTOCOLS, ProtocolSkipped, load_protocol,  # noqa: F401
                                         model_for, protocol, protocol_names)
