@@ -75,7 +75,10 @@ class ShapePCA:
 
     def transform(self, C: np.ndarray, C0: np.ndarray) -> np.ndarray:
         """(F, K) coefficients of canonical shapes C (F, V, 3) relative to the neutral C0 (V, 3)."""
-        d = (np.asarray(C)[..., self.vertices, :] - C0[self.vertices]).reshape(len(C), -1)
+        C = np.asarray(C)
+        # a flat gather of the mouth vertices' coordinates (vertex-major xyz, as the components)
+        cols = (3 * self.vertices[:, None] + np.arange(3)).reshape(-1)
+        d = C.reshape(len(C), -1).take(cols, axis=1) - np.asarray(C0).reshape(-1)[cols]
         return d @ self.components.T
 
 
@@ -98,10 +101,12 @@ class ContourSamples:
         V = np.asarray(V, dtype=np.float64)
         single = V.ndim == 2
         Vb = V[None] if single else V
-        # sparse (N, V) times (V, F*3): all frames in one product
-        flat = Vb.transpose(1, 0, 2).reshape(Vb.shape[1], -1)
-        on = (self.on @ flat).reshape(-1, len(Vb), 3).transpose(1, 0, 2)
-        out = (self.out @ flat).reshape(-1, len(Vb), 3).transpose(1, 0, 2)
+        # sparse (N, k) times (k, F*3) over the k vertices the weights touch: all frames in one
+        # product, without reordering every vertex of every frame (same entries, same sums)
+        nz = np.union1d(self.on.indices, self.out.indices)
+        flat = Vb[:, nz, :].transpose(1, 0, 2).reshape(nz.size, -1)
+        on = (self.on[:, nz] @ flat).reshape(-1, len(Vb), 3).transpose(1, 0, 2)
+        out = (self.out[:, nz] @ flat).reshape(-1, len(Vb), 3).transpose(1, 0, 2)
         return (on[0], out[0]) if single else (on, out)
 
 
@@ -191,18 +196,22 @@ def contour_samples(neutral: np.ndarray, faces: np.ndarray, field: np.ndarray, l
 
 # -------------------------------------------------------------------------------- map search
 def _bilinear(maps: np.ndarray, frame: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Sample maps (F, H, W) at float pixel coordinates (x right, y down; pixel centres at +0.5)."""
+    """Sample maps (F, H, W) at float pixel coordinates (x right, y down; pixel centres at +0.5);
+    samples outside the image read 0."""
     Fn, H, W = maps.shape
     xc, yc = x - 0.5, y - 0.5
     x0 = np.floor(xc).astype(np.int64)
     y0 = np.floor(yc).astype(np.int64)
     ax, ay = xc - x0, yc - y0
+    flat = np.ascontiguousarray(maps).reshape(-1)
+    base = frame * (H * W)
     out = np.zeros(x.shape, np.float64)
     for dx, dy, w in ((0, 0, (1 - ax) * (1 - ay)), (1, 0, ax * (1 - ay)), (0, 1, (1 - ax) * ay), (1, 1, ax * ay)):
         xi, yi = x0 + dx, y0 + dy
         ok = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
-        v = np.zeros(x.shape, np.float64)
-        v[ok] = maps[frame[ok], yi[ok], xi[ok]]
+        # one flat gather with clipped indices, then zero outside: the same values as a masked
+        # gather, several times faster than fancy indexing with three index arrays
+        v = np.where(ok, flat.take(base + np.clip(yi, 0, H - 1) * W + np.clip(xi, 0, W - 1)), 0.0)
         out += w * v
     return out
 
@@ -218,6 +227,42 @@ def _peaks(profile: np.ndarray, threshold: float) -> np.ndarray:
 def search_contours(p: np.ndarray, d: np.ndarray, outer: np.ndarray, inner: np.ndarray, reach: np.ndarray, *,
                     step: float = 0.5, threshold: float = 0.25, min_gap: float = 1.0):
     """Find the detected outer and inner contour along search lines.
+
+    Each line is sampled every ``step`` pixels within ``reach`` of its start (bilinear in the
+    maps); the outer point is the local maximum of B^O above ``threshold`` nearest to the start
+    (ties toward the stronger one), the inner point the first local maximum of B^I above
+    ``threshold`` met walking from the outer point into the mouth, at least ``min_gap`` and at most
+    1.2 × reach away.
+
+    Args:
+        p: (F, N, 2) start points (tracked outer contour, pixels); d: (F, N, 2) unit directions
+            pointing *out of* the mouth.
+        outer, inner: (F, H, W) likelihood maps B^O, B^I in [0, 1].
+        reach: (F,) search half-length in pixels.
+    Returns:
+        a (F, N) signed offset of the outer maximum from p along d (pixels; 0 where none found),
+        b (F, N) distance from the outer maximum inward to the inner maximum (0 where none),
+        found (F, N) bool (an outer maximum was found).
+    """
+    from liplab import _contour_search
+
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    d = np.ascontiguousarray(d, dtype=np.float64)
+    reach = np.ascontiguousarray(reach, dtype=np.float64)
+    Fn, N, _ = p.shape
+    a, b = np.zeros((Fn, N)), np.zeros((Fn, N))
+    found = np.zeros((Fn, N), bool)
+    if Fn:
+        S = int(np.ceil(reach.max() / step))
+        _contour_search.search(p, d, np.ascontiguousarray(outer), np.ascontiguousarray(inner), reach, S,
+                               float(step), float(threshold), float(min_gap), a, b, found)
+    return a, b, found
+
+
+def search_contours_reference(p: np.ndarray, d: np.ndarray, outer: np.ndarray, inner: np.ndarray, reach: np.ndarray, *,
+                    step: float = 0.5, threshold: float = 0.25, min_gap: float = 1.0):
+    """:func:`search_contours` as numpy passes over all samples at once: the reference the compiled
+    kernel (:mod:`liplab._contour_search`) is tested bitwise against.
 
     Args:
         p: (F, N, 2) start points (tracked outer contour, pixels); d: (F, N, 2) unit directions
