@@ -43,3 +43,4 @@ def test_bench_correct_quick(cli, tmp_path):
     for what in ("stream of", "one frame", "split: RBF", "decode", "triangular solves", "FLOP limit"):
         assert what in text, what
     assert "bitwise identical to the sequential loop: yes" in text
+    assert "contour search (compiled)" in text and "`search_contours_reference` here: yes" in text

@@ -178,6 +178,18 @@ def run(quick: bool = False) -> Section:
     t_add = _cpu_time(lambda: _fused.add_displacements(C3, 1, sol, _NO_POSE, 0, False, rec.free_ids, 0, n, Xout),
                       repeat=reps)
     t_rec = best_time(lambda: rec.reconstruct(H, Y), repeat=reps)
+    # the contour search alone: compiled kernel vs its numpy formulation (the features' former cost)
+    from liplab.features import inter_ocular, search_contours, search_contours_reference
+
+    on, out = samples.points(H)
+    p0, q0 = cam.project(on), cam.project(out)
+    d0 = (q0 - p0) / np.maximum(np.linalg.norm(q0 - p0, axis=-1, keepdims=True), 1e-9)
+    reach0 = 0.25 * inter_ocular(cam.project(landmarks))
+    t_search = _cpu_time(lambda: search_contours(p0, d0, maps, maps, reach0), repeat=reps)
+    t_search_ref = _cpu_time(lambda: search_contours_reference(p0, d0, maps, maps, reach0), repeat=2)
+    search_equal = all(a.tobytes() == b.tobytes() for a, b in zip(search_contours(p0, d0, maps, maps, reach0),
+                                                                   search_contours_reference(p0, d0, maps, maps,
+                                                                                             reach0)))
     t_rbf1 = best_time(lambda: predict(X[:1]), repeat=reps)
     t_feat1 = best_time(lambda: features(H[:1]), repeat=reps)
     t_rec1 = best_time(lambda: rec.reconstruct(H[0], Y[0]), repeat=reps, number=3)
@@ -231,6 +243,8 @@ def run(quick: bool = False) -> Section:
             passed=None if quick else t_single * 1e3 <= 3),
         Row("  split (CPU time, one thread each): features (33 PCA + 20 contour distances)", ms(t_feat),
             "ms/frame"),
+        Row("    of which the contour search (compiled) vs its numpy formulation", ms(t_search), "ms/frame",
+            reference=ms(t_search_ref)),
         Row(f"  split: RBF layer ({N} × {D:,} sgemm, 1 BLAS thread)", ms(t_rbf), "ms/frame"),
         Row("  split: decode + edge mapping + D product (fused kernel)", ms(t_dec), "ms/frame"),
         Row(f"  split: triangular solves ({nf:,} unknowns × 3 columns)", ms(t_solve), "ms/frame"),
@@ -245,14 +259,16 @@ def run(quick: bool = False) -> Section:
         f"runs at {gemm_rate / 1e9:.0f} GFLOP/s on one core (measured, single-threaded sgemm: the practical "
         f"FLOP peak of a core) → FLOP limit {limit_flop:,.0f} frames/s for the RBF alone on {ncores} cores. "
         f"The other stages are not FLOP-bound (decode ≈ {dec_flops / 1e6:.1f} MFLOP/frame, solve "
-        f"{solve_flops / 1e6:.1f} MFLOP/frame, scalar code; features: gathers and image lookups): "
+        f"{solve_flops / 1e6:.1f} MFLOP/frame, scalar code; features: image lookups along the search lines): "
         f"with all stages at their one-thread speed the whole correction costs {cpu_frame * 1e3:.2f} ms CPU "
         f"per frame → {limit_cpu:,.0f} frames/s if split perfectly over {ncores} cores.",
         f"Single frame: the RBF reads its {w_bytes / 1e6:.0f} MB weight matrix once per call (bandwidth-bound): "
         f"{bw1 / 1e9:.1f} GB/s measured on one thread, {bw2 / 1e9:.1f} GB/s with the product split over two → "
         f"the RBF alone needs ≥ {w_bytes / bw1 * 1e3:.1f} ms per single frame on one core, "
         f"≥ {w_bytes / bw2 * 1e3:.1f} ms on two (the 3 ms target leaves < 2 ms for it).",
-        "Features: 33 PCA coefficients + 20 contour distances searched in 640×480 likelihood maps; layer: RBF "
+        "Features: 33 PCA coefficients + 20 contour distances searched in 640×480 likelihood maps (the search: "
+        "one compiled pass per line, `liplab._contour_search`; bitwise identical to the numpy formulation "
+        f"`search_contours_reference` here: {'yes' if search_equal else '**no**'}); layer: RBF "
         f"network prediction of {D:,} outputs; reconstruction: compiled per-frame kernels (decode, edge "
         "mapping and product with D fused; SuperLU's symmetric factor, 8-lane triangular solves) on frame "
         "chunks over the cores, pose-free canonical frames (the pose is a rigid product outside the timed loop).",
