@@ -312,7 +312,70 @@ def write_readme(reports: Path, runner: StageRunner, dataset: Path, wall: float,
               f"{wall - ran:.0f} | |{' ' + detail if detail else ''} |",
               f"| total (this run, from process start) | {wall:.0f} | "
               f"{max(runner.peak_bytes.values(), default=0) / 2 ** 30:.2f} | |", ""]
+    run = {"profile": profile, "dataset": shown(dataset), "total_s": round(wall, 1),
+           "peak_gib": round(max(runner.peak_bytes.values(), default=0) / 2 ** 30, 2),
+           "stages": {k: {"seconds": round(v, 1), "peak_gib": round(runner.peak_bytes.get(k, 0) / 2 ** 30, 2),
+                          "cached": bool(runner.cached.get(k))} for k, v in runner.seconds.items()}}
+    atomic_write_text(reports / "run.json", json.dumps(run, indent=1) + "\n")
+    lines += side_by_side(reports)
     return atomic_write_text(reports / "README.md", "\n".join(lines))
+
+
+def side_by_side(reports: Path) -> list[str]:
+    """Markdown lines putting the profiles whose reports sit beside these (``reports/`` and
+    ``reports/<profile>/``, each with the ``run.json`` of its last run) side by side: Table 1 in the
+    primary metric, the learning curve, wall time and peak memory. Empty with fewer than two."""
+    import pandas as pd
+
+    import os
+
+    reports = Path(reports).absolute()
+    has_run = lambda d: (d / "run.json").is_file()      # noqa: E731
+    nested = [x for x in sorted(reports.iterdir()) if x.is_dir() and has_run(x)]
+    top = reports if nested or not has_run(reports.parent) else reports.parent
+    dirs = [d for d in [top] + sorted(x for x in top.iterdir() if x.is_dir()) if has_run(d)]
+    if len(dirs) < 2:
+        return []
+    runs = [json.loads((d / "run.json").read_text()) for d in dirs]
+    names = [r["profile"] for r in runs]
+    rel = [os.path.relpath(d, reports) for d in dirs]
+    head = "| | " + " | ".join(f"[{n}]({r}/README.md)" for n, r in zip(names, rel)) + " |"
+    rows = [head, "|---|" + "---:|" * len(dirs)]
+    t1 = [pd.read_csv(d / "table1.csv") if (d / "table1.csv").exists() else None for d in dirs]
+    methods = []
+    for t in t1:
+        if t is not None:
+            methods += [m for m in t[t["section"] == "all"]["method"] if m not in methods]
+
+    def cell(t, m, col):
+        if t is None:
+            return ""
+        r = t[(t["section"] == "all") & (t["method"] == m)]
+        return "" if r.empty else f"{r[col].iloc[0]:g}"
+
+    rows.append("| test frames (Table 1) | " + " | ".join(cell(t, "base", "frames") for t in t1) + " |")
+    for m in methods:
+        vals = []
+        for t in t1:
+            v, b = cell(t, m, "mean_cm"), cell(t, "base", "mean_cm")
+            vals.append(v if not v or m == "base" else f"{v} ({100 * (1 - float(v) / float(b)):.1f}% below Base)")
+        rows.append(f"| Table 1, {m}: mean cm, primary metric | " + " | ".join(vals) + " |")
+    lc = [pd.read_csv(d / "learning_curve.csv") if (d / "learning_curve.csv").exists() else None for d in dirs]
+    if any(x is not None for x in lc):
+        def curve(t):
+            if t is None:
+                return ""
+            a = t[(t["section"] == "all") & (t["method"] != "base")].sort_values("train_frames")
+            return " → ".join(f"{int(f)}: {v:g}" for f, v in zip(a["train_frames"], a["mean_cm"]))
+        rows.append("| learning curve (MS; training frames: mean cm) | " + " | ".join(curve(t) for t in lc) + " |")
+    rows.append("| wall time of the last run (s, from process start) | "
+                + " | ".join(f"{r['total_s']:.0f}" for r in runs) + " |")
+    rows.append("| of which stages run (not cached) | " + " | ".join(
+        f"{sum(v['seconds'] for v in r['stages'].values() if not v['cached']):.0f}" for r in runs) + " |")
+    rows.append("| peak memory (GiB) | " + " | ".join(f"{r['peak_gib']:.2f}" for r in runs) + " |")
+    return ["## Profiles side by side", "",
+            "Each profile's reports are in their own folder; the figures below come from each folder's CSV files "
+            "(primary metric: true correspondence on synthetic data).", ""] + rows + [""]
 
 
 def _process_age() -> float:

@@ -111,3 +111,32 @@ def test_readme_reports_the_time_between_stages(tmp_path):
             "this report) 0.9 s |") in text
     assert "| total (this run, from process start) | 14 | 1.00 | |" in text
     assert "| synth | 100 | 1.00 | cached (from an earlier run) |" in text
+
+
+def test_readme_puts_profiles_side_by_side(tmp_path):
+    """reports/ and reports/<profile>/ each keep run.json; either README puts them side by side."""
+    import json
+
+    import pandas as pd
+
+    def run(folder, profile, base, ms, wall):
+        folder.mkdir(parents=True, exist_ok=True)
+        pd.DataFrame({"method": ["base", "ms", "base"], "frames": [480, 480, 60], "mean_cm": [base, ms, 0.3],
+                      "section": ["all", "all", "category"]}).to_csv(folder / "table1.csv", index=False)
+        runner = pipeline.StageRunner(tmp_path / "markers")
+        runner.seconds.update({"synth": wall - 10, "protocols": 5.0})
+        runner.cached.update({"synth": False, "protocols": True})
+        runner.peak_bytes.update({"synth": 2 ** 31})
+        return pipeline.write_readme(folder, runner, tmp_path / "ds", wall, profile)
+
+    alone = run(tmp_path / "reports", "default", 0.2, 0.16, 100.0).read_text()
+    assert "side by side" not in alone
+    assert json.loads((tmp_path / "reports" / "run.json").read_text())["stages"]["protocols"]["cached"] is True
+    paper = run(tmp_path / "reports" / "paper", "paper", 0.25, 0.19, 300.0).read_text()
+    assert "## Profiles side by side" in paper
+    assert "| | [default](../README.md) | [paper](./README.md) |" in paper
+    assert "| Table 1, ms: mean cm, primary metric | 0.16 (20.0% below Base) | 0.19 (24.0% below Base) |" in paper
+    assert "| wall time of the last run (s, from process start) | 100 | 300 |" in paper
+    assert "| of which stages run (not cached) | 90 | 290 |" in paper
+    default = run(tmp_path / "reports", "default", 0.2, 0.16, 100.0).read_text()
+    assert "[paper](paper/README.md)" in default and "| test frames (Table 1) | 480 | 480 |" in default
