@@ -209,6 +209,16 @@ def run_table3(proto, ds, exp):
     return run_features(proto, ds, exp, cv=False)
 
 
+def _learning_curve_figure(table, path):
+    from liplab.evaluation import figures
+
+    return figures.learning_curve(table, path)
+
+
+#: protocols that draw their figure from their own table when they run (``liplab evaluate`` too)
+PROTOCOL_FIGURES = {"learning_curve": _learning_curve_figure}
+
+
 def run(name_or_path: str, dataset, *, reports: Path = Path("reports"), exp: Experiment | None = None) -> Path:
     """Run one protocol; write reports/<name>.md and .csv (and <name>_frames.csv); return the .md path."""
     from liplab.dataset import Dataset
@@ -227,6 +237,8 @@ def run(name_or_path: str, dataset, *, reports: Path = Path("reports"), exp: Exp
         log(f"protocol {name} skipped: {why}; wrote {reports / (name + '.md')}")
         raise
     atomic_write_text(reports / f"{name}.csv", table.to_csv(index=False))
+    if name in PROTOCOL_FIGURES:        # a figure drawn from the protocol's own table only
+        PROTOCOL_FIGURES[name](table, reports / f"{name}.png")
     if err is not None:
         atomic_write_text(reports / f"{name}_frames.csv", err.to_csv(index=False))
     md = header(proto, ds, time.perf_counter() - t0, exp if err is not None else None) + "\n" + body + "\n\n" + \
