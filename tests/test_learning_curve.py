@@ -25,8 +25,9 @@ def test_clip_subsets_are_nested_whole_and_in_order(n, a, b):
     rows_s, rows_l = small.X[:, 0].astype(int), large.X[:, 0].astype(int)
     assert set(rows_s) <= set(rows_l) and rows_s.size >= min(n, 1)
     assert np.all(np.diff(rows_l) > 0)                                  # time order kept
-    clips = np.unique(rows_l // 20)                                      # whole clips only
-    assert rows_l.size == sum(min(20, n - 20 * c) for c in clips)
+    clips = np.unique(rows_l // 10)                                      # whole segments only
+    assert rows_l.size == sum(min(10, n - 10 * c) for c in clips)
+    assert len(clips) == max(1, int(np.floor(hi * -(-n // 10) + 0.5)))
     assert np.array_equal(large.Y, large.X * 2) and large.categories == [f"c{i}" for i in rows_l]
 
 

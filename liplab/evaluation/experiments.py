@@ -43,10 +43,11 @@ class ModelSpec:
         return hashlib.sha256(json.dumps([d, ds_key, code_key], sort_keys=True).encode()).hexdigest()[:16]
 
 
-def subsample_clips(data: list, fraction: float, clip_frames: int = 20) -> list:
-    """``data`` (TakeData) keeping ``fraction`` of each take's clips of ``clip_frames`` consecutive
-    frames (at least one), whole clips in time order. The clips are a seeded permutation of the take's
-    (seeded by subject and take name), so a smaller fraction's clips are a subset of a larger one's."""
+def subsample_clips(data: list, fraction: float, clip_frames: int = 10) -> list:
+    """``data`` (TakeData) keeping ``fraction`` of each take's segments of ``clip_frames`` consecutive
+    frames (rounded half up, at least one), whole segments in time order. The segments are a seeded
+    permutation of the take's (seeded by subject and take name), so a smaller fraction's segments are
+    a subset of a larger one's. Segments of 10 frames make 25/50/75% exact on 40-frame takes."""
     import zlib
 
     if not 0.0 < fraction <= 1.0:
@@ -58,7 +59,7 @@ def subsample_clips(data: list, fraction: float, clip_frames: int = 20) -> list:
         n = len(d.X)
         clips = -(-n // clip_frames)
         rng = np.random.default_rng(zlib.crc32(f"{d.subject}/{d.take}".encode()))
-        keep = np.sort(rng.permutation(clips)[:max(1, int(round(fraction * clips)))])
+        keep = np.sort(rng.permutation(clips)[:max(1, int(np.floor(fraction * clips + 0.5)))])
         rows = np.flatnonzero(np.isin(np.arange(n) // clip_frames, keep))
         out.append(dataclasses.replace(d, X=d.X[rows], Y=None if d.Y is None else d.Y[rows], valid=d.valid[rows],
                                        categories=[d.categories[i] for i in rows] if d.categories else []))

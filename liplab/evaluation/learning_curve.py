@@ -1,8 +1,8 @@
 """The learning curve (beyond the paper): MS error on the test takes against the number of training
 frames.
 
-MS is trained on a share of every training take — 25, 50, 75 and 100% of its 20-frame clips, a
-seeded choice of whole clips in which a smaller share's clips are a subset of a larger one's
+MS is trained on a share of every training take — 25, 50, 75 and 100% of its 10-frame segments, a
+seeded choice of whole segments in which a smaller share's are a subset of a larger one's
 (:func:`liplab.evaluation.experiments.subsample_clips`) — with its own λ/σ cross-validation at each
 size, and corrected test takes are measured in every metric. It answers whether more capture
 sessions would still pay: a curve still falling at 100% says yes. The 100% point is the MS model of
@@ -51,7 +51,7 @@ def run_learning_curve(proto, ds, exp):
     md = ["## MS error against the number of training frames (all test frames of " + ", ".join(subjects) + ")", "",
           md_table(t[["method", "fraction", "train_frames", "frames", "mean_cm", "ci95_lo_cm", "ci95_hi_cm",
                       "vs_base_pct", "true_mean_cm", "surface_mean_cm", "registration_mean_cm"]]), "",
-          "`fraction`: share of every training take's 20-frame clips; `train_frames`: the frames the network "
+          "`fraction`: share of every training take's 10-frame segments; `train_frames`: the frames the network "
           "was trained on (its λ, σ and prototype spacing cross-validated at that size); the Base row has no "
           "training. Figure: `learning_curve.png`.", "",
           "## Orderings (paired bootstrap, primary metric)", "", md_table(checks), "",
