@@ -259,21 +259,10 @@ def search_contours(p: np.ndarray, d: np.ndarray, outer: np.ndarray, inner: np.n
     return a, b, found
 
 
-def search_contours_reference(p: np.ndarray, d: np.ndarray, outer: np.ndarray, inner: np.ndarray, reach: np.ndarray, *,
-                    step: float = 0.5, threshold: float = 0.25, min_gap: float = 1.0):
-    """:func:`search_contours` as numpy passes over all samples at once: the reference the compiled
-    kernel (:mod:`liplab._contour_search`) is tested bitwise against.
-
-    Args:
-        p: (F, N, 2) start points (tracked outer contour, pixels); d: (F, N, 2) unit directions
-            pointing *out of* the mouth.
-        outer, inner: (F, H, W) likelihood maps B^O, B^I in [0, 1].
-        reach: (F,) search half-length in pixels.
-    Returns:
-        a (F, N) signed offset of the outer maximum from p along d (pixels; 0 where none found),
-        b (F, N) distance from the outer maximum inward to the inner maximum (0 where none),
-        found (F, N) bool (an outer maximum was found).
-    """
+def search_contours_reference(p: np.ndarray, d: np.ndarray, outer: np.ndarray, inner: np.ndarray,
+                              reach: np.ndarray, *, step: float = 0.5, threshold: float = 0.25, min_gap: float = 1.0):
+    """:func:`search_contours` (same arguments and results) as numpy passes over all samples at once:
+    the reference the compiled kernel (:mod:`liplab._contour_search`) is tested bitwise against."""
     Fn, N, _ = p.shape
     S = int(np.ceil(reach.max() / step))
     ts = np.arange(-S, S + 1) * step                                  # (2S+1,)
