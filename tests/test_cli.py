@@ -22,3 +22,12 @@ def test_every_command_has_help(cli):
         assert code == 0 and "usage: liplab " + name in out
     known = [n for n in names if n in ORDER]
     assert known == sorted(known, key=ORDER.index)
+
+
+def test_evaluate_help_lists_every_shipped_protocol(cli):
+    from liplab.resources import protocol_names
+
+    code, out, _ = cli("evaluate", "--help")
+    assert code == 0 and "shipped protocols:" in out
+    listed = [line.split()[0] for line in out.split("shipped protocols:")[1].strip().splitlines()]
+    assert listed == protocol_names() and "learning_curve" in listed

@@ -7,10 +7,11 @@ from pathlib import Path
 NAME = "evaluate"
 HELP = "run an evaluation protocol (table1, table2, table3, affine_vs_rbf, hyperparameters, outdoor, ladder, ...)"
 DESCRIPTION = """Run an evaluation protocol shipped with liplab (evaluation/<name>.toml; `all`: every one) or
-your own TOML
-on a dataset: trains the regressors it needs (cached under DATASET/models/), corrects the
-test takes, and writes reports/<name>.md and reports/<name>.csv (plus per-frame errors in
-reports/<name>_frames.csv). Use `all` to run every protocol."""
+your own TOML on a dataset: trains the regressors it needs (cached under DATASET/models/),
+corrects the test takes, and writes reports/<name>.md and reports/<name>.csv (plus per-frame
+errors in reports/<name>_frames.csv). Errors are in cm; the primary metric is the true
+correspondence where the dataset knows it, else the surface distance (README, "What the numbers
+mean")."""
 
 
 def add_arguments(p):
@@ -21,6 +22,21 @@ def add_arguments(p):
     from liplab.parallel import add_arguments as add_parallel
 
     add_parallel(p)      # --workers N: one take per task, the λ/σ cross-validation as (fold, σ) tasks
+    p.epilog = "shipped protocols:\n" + "\n".join(f"  {name:<17} {title}" for name, title in _shipped())
+
+
+def _shipped() -> list[tuple[str, str]]:
+    """(name, title) of the protocols liplab ships."""
+    import sys
+
+    from liplab.resources import protocol_dir
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+
+    return [(f.stem, tomllib.loads(f.read_text()).get("title", "")) for f in sorted(protocol_dir().glob("*.toml"))]
 
 
 def run(args) -> int:
