@@ -270,6 +270,8 @@ REPORT_FILES = {
     "rotation.md": "Head rotation: Ours with and without rotation compensation vs yaw/pitch angle (figure rotation.png)",
     "front_end.md": "Front end: inpainting PSNR/SSIM, contour F-measures, tracker error",
     "synth.md": "The synthetic world: generation time per stage, the tracker's representational floor",
+    "profiles.md": "Every profile's reports (reports/, reports/<profile>/) side by side: Table 1, learning curve, "
+                   "wall time, peak memory",
     "performance.md": "Benchmarks (`liplab bench`), each against a reference implementation",
     "contact_sheet.png": "Rendered frames: studio (tattooed, clean), rig views, outdoor",
     "error_heatmap.png": "Per-vertex error heat maps, Base vs Ours (Fig. 15 style)",
@@ -315,7 +317,6 @@ def write_readme(reports: Path, runner: StageRunner, dataset: Path, wall: float,
            "stages": {k: {"seconds": round(v, 1), "peak_gib": round(runner.peak_bytes.get(k, 0) / 2 ** 30, 2),
                           "cached": bool(runner.cached.get(k))} for k, v in runner.seconds.items()}}
     atomic_write_text(reports / "run.json", json.dumps(run, indent=1) + "\n")
-    lines += side_by_side(reports)
     return atomic_write_text(reports / "README.md", "\n".join(lines))
 
 
@@ -340,24 +341,21 @@ def _run_info(folder: Path) -> dict | None:
             "stages": stages}
 
 
-def side_by_side(reports: Path) -> list[str]:
-    """Markdown lines putting the profiles whose reports sit beside these (``reports/`` and
-    ``reports/<profile>/``, each with the ``run.json`` of its last run) side by side: Table 1 in the
-    primary metric, the learning curve, wall time and peak memory. Empty with fewer than two."""
-    import pandas as pd
-
+def write_profiles(top: Path) -> Path | None:
+    """``top/profiles.md``: the profiles whose reports sit in ``top`` (``reports/``) and its subfolders
+    (``reports/<profile>/``) side by side — Table 1 in the primary metric, the learning curve, wall
+    time and peak memory — from each folder's ``run.json`` (or README). None with fewer than two."""
     import os
 
-    reports = Path(reports).absolute()
-    has_run = lambda d: _run_info(d) is not None         # noqa: E731
-    nested = [x for x in sorted(reports.iterdir()) if x.is_dir() and has_run(x)]
-    top = reports if nested or not has_run(reports.parent) else reports.parent
-    dirs = [d for d in [top] + sorted(x for x in top.iterdir() if x.is_dir()) if has_run(d)]
+    import pandas as pd
+
+    top = Path(top).absolute()
+    dirs = [d for d in [top] + sorted(x for x in top.iterdir() if x.is_dir()) if _run_info(d) is not None]
     if len(dirs) < 2:
-        return []
+        return None
     runs = [_run_info(d) for d in dirs]
     names = [r["profile"] for r in runs]
-    rel = [os.path.relpath(d, reports) for d in dirs]
+    rel = [os.path.relpath(d, top) for d in dirs]
     head = "| | " + " | ".join(f"[{n}]({r}/README.md)" for n, r in zip(names, rel)) + " |"
     rows = [head, "|---|" + "---:|" * len(dirs)]
     t1 = [pd.read_csv(d / "table1.csv") if (d / "table1.csv").exists() else None for d in dirs]
@@ -392,9 +390,19 @@ def side_by_side(reports: Path) -> list[str]:
     rows.append("| of which stages run (not cached) | " + " | ".join(
         f"{sum(v['seconds'] for v in r['stages'].values() if not v['cached']):.0f}" for r in runs) + " |")
     rows.append("| peak memory (GiB) | " + " | ".join(f"{r['peak_gib']:.2f}" for r in runs) + " |")
-    return ["## Profiles side by side", "",
-            "Each profile's reports are in their own folder; the figures below come from each folder's CSV files "
-            "(primary metric: true correspondence on synthetic data).", ""] + rows + [""]
+    lines = ["# liplab reports: the profiles side by side", "",
+             "Each profile's reports are in their own folder (written by `liplab reproduce --profile NAME`); every "
+             "figure below is read from that folder's CSV files and `run.json`. Errors in cm, primary metric (true "
+             "correspondence on synthetic data). Regenerate: `liplab reproduce --profiles-only` (also written at "
+             "the end of every `liplab reproduce`).", ""] + rows + [""]
+    return atomic_write_text(top / "profiles.md", "\n".join(lines))
+
+
+def profiles_top(reports: Path) -> Path:
+    """The folder holding every profile's reports: ``reports`` itself, or its parent when ``reports``
+    is a ``reports/<profile>/`` folder beside the default profile's reports."""
+    reports = Path(reports).absolute()
+    return reports.parent if _run_info(reports.parent) is not None else reports
 
 
 def _process_age() -> float:
@@ -433,4 +441,6 @@ def reproduce(*, dataset: Path | None = None, profile: str = "default", reports:
             runner.run(st)
         tc = time.perf_counter()
     runner.overhead["cluster shutdown"] = time.perf_counter() - tc
-    return write_readme(reports, runner, dataset, time.perf_counter() - t0, profile)
+    readme = write_readme(reports, runner, dataset, time.perf_counter() - t0, profile)
+    write_profiles(profiles_top(reports))
+    return readme

@@ -113,8 +113,8 @@ def test_readme_reports_the_time_between_stages(tmp_path):
     assert "| synth | 100 | 1.00 | cached (from an earlier run) |" in text
 
 
-def test_readme_puts_profiles_side_by_side(tmp_path):
-    """reports/ and reports/<profile>/ each keep run.json; either README puts them side by side."""
+def test_profiles_side_by_side(tmp_path, cli):
+    """reports/ and reports/<profile>/ each keep run.json; reports/profiles.md puts them side by side."""
     import json
 
     import pandas as pd
@@ -129,20 +129,25 @@ def test_readme_puts_profiles_side_by_side(tmp_path):
         runner.peak_bytes.update({"synth": 2 ** 31})
         return pipeline.write_readme(folder, runner, tmp_path / "ds", wall, profile)
 
-    alone = run(tmp_path / "reports", "default", 0.2, 0.16, 100.0).read_text()
-    assert "side by side" not in alone
-    assert json.loads((tmp_path / "reports" / "run.json").read_text())["stages"]["protocols"]["cached"] is True
-    paper = run(tmp_path / "reports" / "paper", "paper", 0.25, 0.19, 300.0).read_text()
-    assert "## Profiles side by side" in paper
-    assert "| | [default](../README.md) | [paper](./README.md) |" in paper
-    assert "| Table 1, ms: mean cm, primary metric | 0.16 (20.0% below Base) | 0.19 (24.0% below Base) |" in paper
-    assert "| wall time of the last run (s, from process start) | 100 | 300 |" in paper
-    assert "| of which stages run (not cached) | 90 | 290 |" in paper
-    default = run(tmp_path / "reports", "default", 0.2, 0.16, 100.0).read_text()
-    assert "[paper](paper/README.md)" in default and "| test frames (Table 1) | 480 | 480 |" in default
+    top = tmp_path / "reports"
+    run(top, "default", 0.2, 0.16, 100.0)
+    assert json.loads((top / "run.json").read_text())["stages"]["protocols"]["cached"] is True
+    assert pipeline.write_profiles(top) is None                 # one profile: nothing to compare
+    code, _, err = cli("reproduce", "--profiles-only", "--reports", top)
+    assert code == 2 and "fewer than two" in err
+    run(top / "paper", "paper", 0.25, 0.19, 300.0)
+    assert pipeline.profiles_top(top / "paper") == top and pipeline.profiles_top(top) == top
+    code, out, err = cli("reproduce", "--profiles-only", "--reports", top / "paper")
+    assert code == 0, err
+    text = (top / "profiles.md").read_text()
+    assert "| | [default](./README.md) | [paper](paper/README.md) |" in text
+    assert "| Table 1, ms: mean cm, primary metric | 0.16 (20.0% below Base) | 0.19 (24.0% below Base) |" in text
+    assert "| wall time of the last run (s, from process start) | 100 | 300 |" in text
+    assert "| of which stages run (not cached) | 90 | 290 |" in text
+    assert "| test frames (Table 1) | 480 | 480 |" in text
 
 
-def test_side_by_side_reads_reports_written_before_run_json(tmp_path):
+def test_profiles_read_reports_written_before_run_json(tmp_path):
     """An older run's folder has only its README: the facts are read back from it."""
     import pandas as pd
 
@@ -161,5 +166,6 @@ def test_side_by_side_reads_reports_written_before_run_json(tmp_path):
     runner.seconds.update({"synth": 90.0})
     pd.DataFrame({"method": ["base"], "frames": [480], "mean_cm": [0.2], "section": ["all"]}).to_csv(
         tmp_path / "table1.csv", index=False)
-    text = pipeline.write_readme(tmp_path, runner, tmp_path / "ds", 100.0, "default").read_text()
+    pipeline.write_readme(tmp_path, runner, tmp_path / "ds", 100.0, "default")
+    text = pipeline.write_profiles(tmp_path).read_text()
     assert "| of which stages run (not cached) | 90 | 1500 |" in text and "| test frames (Table 1) | 480 | 800 |" in text

@@ -27,13 +27,26 @@ def add_arguments(p):
     p.add_argument("--reports", type=Path, default=None,
                    help="output folder (default: reports/ for the default profile, reports/<profile>/ for another "
                         "profile, DATASET/reports/ with --dataset)")
+    p.add_argument("--profiles-only", action="store_true",
+                   help="run nothing: rewrite reports/profiles.md (every profile's reports under reports/ side by "
+                        "side) from the folders' run.json")
     from liplab.parallel import add_arguments as parallel_arguments
 
     parallel_arguments(p)
 
 
 def run(args) -> int:
-    from liplab.pipeline import reproduce
+    from liplab.errors import InputError
+    from liplab.pipeline import profiles_top, reproduce, write_profiles
+
+    if args.profiles_only:
+        top = profiles_top(args.reports or Path("reports"))
+        out = write_profiles(top) if top.is_dir() else None
+        if out is None:
+            raise InputError(f"{top}: fewer than two profiles' reports (README.md or run.json of a "
+                             "`liplab reproduce` run) to put side by side")
+        print(out)
+        return 0
 
     if args.reports is not None:
         reports = args.reports
