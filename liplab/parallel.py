@@ -91,6 +91,7 @@ class Executor:
                 # the cluster waits for it (:meth:`_ready`) and re-raises what went wrong.
                 import threading
 
+                _import_before_threads()
                 box: list = []
 
                 def start():
@@ -277,3 +278,21 @@ def add_arguments(p) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="run tasks on a local Dask cluster with N single-threaded workers (default: in-process)")
     p.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler (tcp://host:port)")
+
+
+def _import_before_threads() -> None:
+    """Import, in the calling thread, the extension modules that must not load while another thread
+    imports: usd-core's libraries run static initializers that drop and retake the GIL while the
+    dynamic loader's lock is held (``Tf_SingletonPyGILDropper``). If the cluster-start thread holds
+    the GIL and loads any extension module (``dlopen`` waits for that lock) at that moment, neither
+    thread can go on — seen as a `liplab evaluate --workers 2` that hung for good with the main
+    thread importing ``pxr`` and the cluster thread importing ``_heapq``. With ``pxr`` (and Dask,
+    which the thread would import) loaded first, the thread starts no such import."""
+    import distributed  # noqa: F401
+    from distributed import Client, LocalCluster  # noqa: F401
+    from pxr import Gf, Kind, Sdf, Tf, Usd, UsdGeom, UsdShade, UsdSkel, Vt  # noqa: F401
+
+    try:
+        from pxr import UsdValidation  # noqa: F401  (newer usd-core only)
+    except ImportError:
+        pass

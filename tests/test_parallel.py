@@ -327,3 +327,30 @@ def test_inpaint_on_two_workers_writes_identical_frames(quick_dataset, cluster2,
     assert all(out["in-process"][k] == out["2 workers"][k] for k in out["in-process"]), "inpainted frames differ"
     pd.testing.assert_frame_equal(quality["in-process"], quality["2 workers"], check_exact=True)
     assert set(quality["2 workers"]["method"]) == {"raw", "telea", "ours"}
+
+
+def test_usd_and_dask_are_imported_before_the_cluster_start_thread():
+    """usd-core's static initializers drop the GIL under the dynamic loader's lock: a thread that
+    loads an extension module at that moment deadlocks the process (a `liplab evaluate --workers 2`
+    hung so). The executor therefore loads pxr and Dask before its cluster-start thread exists."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, threading\n"
+        "from liplab.parallel import Executor\n"
+        "seen = {}\n"
+        "start = threading.Thread.start\n"
+        "def spy(self):\n"
+        "    seen[self.name] = all(m in sys.modules for m in ('pxr.Usd', 'pxr.UsdGeom', 'pxr.Sdf', 'distributed'))\n"
+        "    start(self)\n"
+        "threading.Thread.start = spy\n"
+        "Executor._connect = lambda self: None\n"
+        "ex = Executor(workers=1)\n"
+        "assert 'pxr.Usd' not in sys.modules\n"
+        "ex.__enter__()\n"
+        "ex._ready()\n"
+        "print(seen.get('liplab-cluster-start'))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "True"
