@@ -375,7 +375,11 @@ def write_profiles(top: Path) -> Path | None:
         vals = []
         for t in t1:
             v, b = cell(t, m, "mean_cm"), cell(t, "base", "mean_cm")
-            vals.append(v if not v or m == "base" else f"{v} ({100 * (1 - float(v) / float(b)):.1f}% below Base)")
+            if not v or m == "base":
+                vals.append(v)
+                continue
+            pct = 100 * (1 - float(v) / float(b))
+            vals.append(f"{v} ({abs(pct):.1f}% {'below' if pct >= 0 else 'above'} Base)")
         rows.append(f"| Table 1, {m}: mean cm, primary metric | " + " | ".join(vals) + " |")
     lc = [pd.read_csv(d / "learning_curve.csv") if (d / "learning_curve.csv").exists() else None for d in dirs]
     if any(x is not None for x in lc):
@@ -389,6 +393,8 @@ def write_profiles(top: Path) -> Path | None:
                 + " | ".join(f"{r['total_s']:.0f}" for r in runs) + " |")
     rows.append("| of which stages run (not cached) | " + " | ".join(
         f"{sum(v['seconds'] for v in r['stages'].values() if not v['cached']):.0f}" for r in runs) + " |")
+    rows.append("| stage time behind these reports (s; cached stages counted with the run that made them) | " + " | ".join(
+        f"{sum(v['seconds'] for v in r['stages'].values()):.0f}" for r in runs) + " |")
     rows.append("| peak memory (GiB) | " + " | ".join(f"{r['peak_gib']:.2f}" for r in runs) + " |")
     lines = ["# liplab reports: the profiles side by side", "",
              "Each profile's reports are in their own folder (written by `liplab reproduce --profile NAME`); every "

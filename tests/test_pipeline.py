@@ -121,8 +121,9 @@ def test_profiles_side_by_side(tmp_path, cli):
 
     def run(folder, profile, base, ms, wall):
         folder.mkdir(parents=True, exist_ok=True)
-        pd.DataFrame({"method": ["base", "ms", "base"], "frames": [480, 480, 60], "mean_cm": [base, ms, 0.3],
-                      "section": ["all", "all", "category"]}).to_csv(folder / "table1.csv", index=False)
+        pd.DataFrame({"method": ["base", "ms", "contour", "base"], "frames": [480, 480, 480, 60],
+                      "mean_cm": [base, ms, 1.5 * base, 0.3],
+                      "section": ["all", "all", "all", "category"]}).to_csv(folder / "table1.csv", index=False)
         runner = pipeline.StageRunner(tmp_path / "markers")
         runner.seconds.update({"synth": wall - 10, "protocols": 5.0})
         runner.cached.update({"synth": False, "protocols": True})
@@ -142,8 +143,10 @@ def test_profiles_side_by_side(tmp_path, cli):
     text = (top / "profiles.md").read_text()
     assert "| | [default](./README.md) | [paper](paper/README.md) |" in text
     assert "| Table 1, ms: mean cm, primary metric | 0.16 (20.0% below Base) | 0.19 (24.0% below Base) |" in text
+    assert "| Table 1, contour: mean cm, primary metric | 0.3 (50.0% above Base) | 0.375 (50.0% above Base) |" in text
     assert "| wall time of the last run (s, from process start) | 100 | 300 |" in text
     assert "| of which stages run (not cached) | 90 | 290 |" in text
+    assert "| stage time behind these reports (s; cached stages counted with the run that made them) | 95 | 295 |" in text
     assert "| test frames (Table 1) | 480 | 480 |" in text
 
 
