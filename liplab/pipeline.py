@@ -326,7 +326,13 @@ def _run_info(folder: Path) -> dict | None:
     import re
 
     if (folder / "run.json").is_file():
-        return json.loads((folder / "run.json").read_text())
+        try:        # a damaged or foreign run.json is not a run: skipped, never a failure after a long job
+            run = json.loads((folder / "run.json").read_text())
+            if isinstance(run, dict) and {"profile", "total_s", "peak_gib", "stages"} <= set(run):
+                return run
+        except ValueError:
+            pass
+        return None
     readme = folder / "README.md"
     if not readme.is_file():
         return None
@@ -350,10 +356,10 @@ def write_profiles(top: Path) -> Path | None:
     import pandas as pd
 
     top = Path(top).absolute()
-    dirs = [d for d in [top] + sorted(x for x in top.iterdir() if x.is_dir()) if _run_info(d) is not None]
+    found = [(d, _run_info(d)) for d in [top] + sorted(x for x in top.iterdir() if x.is_dir())]
+    dirs, runs = [d for d, r in found if r is not None], [r for _, r in found if r is not None]
     if len(dirs) < 2:
         return None
-    runs = [_run_info(d) for d in dirs]
     names = [r["profile"] for r in runs]
     rel = [os.path.relpath(d, top) for d in dirs]
     head = "| | " + " | ".join(f"[{n}]({r}/README.md)" for n, r in zip(names, rel)) + " |"
@@ -398,7 +404,8 @@ def write_profiles(top: Path) -> Path | None:
     rows.append("| peak memory (GiB) | " + " | ".join(f"{r['peak_gib']:.2f}" for r in runs) + " |")
     lines = ["# liplab reports: the profiles side by side", "",
              "Each profile's reports are in their own folder (written by `liplab reproduce --profile NAME`); every "
-             "figure below is read from that folder's CSV files and `run.json`. Errors in cm, primary metric (true "
+             "figure below is read from that folder's CSV files and `run.json` (its README for runs made before "
+             "run.json existed). Errors in cm, primary metric (true "
              "correspondence on synthetic data). Regenerate: `liplab reproduce --profiles-only` (also written at "
              "the end of every `liplab reproduce`).", ""] + rows + [""]
     return atomic_write_text(top / "profiles.md", "\n".join(lines))

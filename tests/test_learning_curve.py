@@ -65,6 +65,9 @@ def test_learning_curve_protocol(tracked, tmp_path, cli):
     assert (tmp_path / "rep" / "learning_curve.png").stat().st_size > 1000     # drawn by the protocol run
     png = figures.learning_curve(t, tmp_path / "lc.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    proto.write_text('protocol = "learning_curve"\nfractions = [0.331, 0.334, 1.0]\n')
+    code, _, err = cli("evaluate", proto, "--dataset", tracked, "--reports", tmp_path / "rep3")
+    assert code == 2 and "same percentage" in err
     proto.write_text('protocol = "learning_curve"\nfractions = [0.0, 1.0]\n')
     code, _, err = cli("evaluate", proto, "--dataset", tracked, "--reports", tmp_path / "rep2")
     assert code == 2 and "fractions" in err

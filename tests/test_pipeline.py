@@ -148,6 +148,11 @@ def test_profiles_side_by_side(tmp_path, cli):
     assert "| of which stages run (not cached) | 90 | 290 |" in text
     assert "| stage time behind these reports (s; cached stages counted with the run that made them) | 95 | 295 |" in text
     assert "| test frames (Table 1) | 480 | 480 |" in text
+    (top / "broken").mkdir()
+    (top / "broken" / "run.json").write_text("{not json")          # skipped, not a failure
+    (top / "foreign").mkdir()
+    (top / "foreign" / "run.json").write_text('{"profile": "x"}')
+    assert "broken" not in pipeline.write_profiles(top).read_text() and pipeline._run_info(top / "foreign") is None
 
 
 def test_profiles_read_reports_written_before_run_json(tmp_path):

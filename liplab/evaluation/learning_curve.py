@@ -32,6 +32,8 @@ def run_learning_curve(proto, ds, exp):
     specs = {_label(f): (ms if f == 1.0 else ModelSpec(f"{ms.name}_frac{round(100 * f)}", ms.regressor,
                                                        ms.feature_set, ms.subjects, fraction=f))
              for f in fractions}
+    if len(specs) < len(fractions):
+        raise InputError(f"learning_curve: fractions {fractions} name the same percentage twice")
     subjects = proto.get("test_subjects") or train_subjects(ds)
     check_subjects(ds, subjects, "test subjects")
     pairs = test_takes(ds, subjects, proto.get("test_takes"))
