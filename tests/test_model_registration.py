@@ -27,10 +27,11 @@ def _target(model, rng):
     return model.shape(alpha, w), (s, R, t)
 
 
-@pytest.mark.parametrize("prior, tol", [((1e-9, 1e-9), 0.012), (None, 0.03)])
-def test_fit_recovers_a_model_shape_and_embeds_vertices_on_themselves(model, prior, tol):
-    """Without the expression prior the fit converges onto the shape (the trust region's 100 rounds
-    leave < 0.012 cm); the default annealed prior biases the weights toward 0, by < 0.03 cm."""
+@pytest.mark.parametrize("prior, iterations, tol", [((1e-9, 1e-9), 300, 0.005), (None, None, 0.015)])
+def test_fit_recovers_a_model_shape_and_embeds_vertices_on_themselves(model, prior, iterations, tol):
+    """Without the expression prior the fit converges onto the shape (300 rounds of the trust region
+    leave < 0.005 cm, 500 leave 0.0004); the default annealed prior biases the weights toward 0, by
+    < 0.015 cm in the default 150 rounds."""
     from liplab.geometry import resample
 
     rng = np.random.default_rng(3)
@@ -39,7 +40,7 @@ def test_fit_recovers_a_model_shape_and_embeds_vertices_on_themselves(model, pri
     L = model.landmarks(V)
     # start: the generic neutral, a pose 2 degrees and 1 mm off
     start = (s * 1.02, rotation_exp(np.array([0.0, 0.035, 0.0])) @ R, t + 0.1)
-    kw = {} if prior is None else {"expression_prior": prior}
+    kw = {} if prior is None else {"expression_prior": prior, "iterations": iterations}
     fit = fit_model_to_surface(model, V, model.faces, L, similarity0=start, **kw)
     err = np.linalg.norm(fit.vertices - V, axis=1)
     assert err[model.mouth_vertices].mean() < tol, err[model.mouth_vertices].mean()

@@ -9,10 +9,11 @@ move with identity and expression, so fitting *the model* to the HQ surface keep
 their semantic places. The fit: similarity ``(s, R, t)``, identity ``alpha`` and expression weights
 ``w`` (bounded 0..1) minimising
 
-    sum_v m_v [ (n_v . (x_v - p_v))^2 + point_weight |x_v - p_v|^2 ]      dense closest points p_v
+    sum_v m_v c_v [ (n_v . (x_v - p_v))^2 + point_weight |x_v - p_v|^2 ]  dense closest points p_v
   + landmark_weight sum_l |x_l - L_l|^2                                    68 reference landmarks
   + N [ damping |theta - theta_prev|^2 + prior_k |w|^2 ]                   trust region, expression prior
 
+(``m_v`` 1 for a pair that is used, ``c_v`` = ``mouth_weight`` on the mouth region, else 1)
 in model space, alternating closest points, one bounded linear least-squares solve
 (:func:`scipy.optimize.lsq_linear`) and a weighted Umeyama similarity. The expression prior is
 annealed from strong to weak (a continuation: the identity settles first, then the expression), so
@@ -21,7 +22,12 @@ The tracker vertices' embedding is their closest point on the HQ surface.
 
 Settings were chosen on the *training* subjects' reference captures (S1-S4 of the default world),
 against the world's true correspondence (evaluation only): mean lip-vertex embedding error
-0.083 cm (non-rigid ICP with lip lines) -> 0.025 cm (this fit).
+0.083 cm (non-rigid ICP with lip lines) -> 0.025 cm (this fit with the face weighted evenly, 100
+iterations, prior 3 -> 0.3) -> 0.0127 cm (S1 0.009, S2 0.015, S3 0.015, S4 0.012: the mouth
+weighted 8x, so the rest of the face's misfit no longer drags the lips along the surface; 150
+iterations annealing the prior to 0.03, so the expression finishes the mouth's shape). Of the
+variants tried, the fit's own residual on the lips ranked them as the truth did (multi-start from
+the neutral expression, weaker or annealed landmarks: no better).
 """
 
 from __future__ import annotations
@@ -33,13 +39,14 @@ import numpy as np
 from liplab.errors import InputError
 
 #: fit settings (see the module docstring for how they were chosen)
-ITERATIONS = 100
-EXPRESSION_PRIOR = (3.0, 0.3)       # start, end of the geometric annealing
+ITERATIONS = 150
+EXPRESSION_PRIOR = (3.0, 0.03)      # start, end of the geometric annealing
 DAMPING = 0.3
 POINT_WEIGHT = 0.1
 LANDMARK_WEIGHT = 1.0
 NORMAL_THRESHOLD = 0.7
 MAX_DISTANCE_CM = 0.5
+MOUTH_WEIGHT = 8.0
 
 
 @dataclass
@@ -67,7 +74,7 @@ def fit_model_to_surface(model, V, F, landmarks, *, alpha0=None, weights0=None, 
                          iterations: int = ITERATIONS, expression_prior=EXPRESSION_PRIOR,
                          damping: float = DAMPING, point_weight: float = POINT_WEIGHT,
                          landmark_weight: float = LANDMARK_WEIGHT, normal_threshold: float = NORMAL_THRESHOLD,
-                         max_distance: float = MAX_DISTANCE_CM) -> ModelFit:
+                         max_distance: float = MAX_DISTANCE_CM, mouth_weight: float = MOUTH_WEIGHT) -> ModelFit:
     """Fit the tracker's linear model to a target surface (see the module docstring).
 
     model: :class:`liplab.face_model.FaceModel`; V (N, 3) cm, F (T, 3): the target mesh (world);
@@ -114,6 +121,7 @@ def fit_model_to_surface(model, V, F, landmarks, *, alpha0=None, weights0=None, 
     # the data terms are measured in mm whatever units the model is stored in, so that the fit does
     # not depend on them (its priors and trust region were chosen against residuals in mm)
     to_mm = float(getattr(model, "unit_scale", 1.0)) * 10.0
+    region = np.where(np.asarray(model.mouth_vertices, bool), float(mouth_weight), 1.0)
     n_used = 0
     for it in range(iterations):
         Xm = shape(theta)
@@ -125,7 +133,7 @@ def fit_model_to_surface(model, V, F, landmarks, *, alpha0=None, weights0=None, 
         if n_used < 3:
             raise InputError("model registration: fewer than 3 tracker vertices find the HQ surface "
                              "(are the landmarks of the reference capture right?)")
-        sw = np.sqrt(ok.astype(np.float64)) * to_mm
+        sw = np.sqrt(ok * region) * to_mm
         Pm = (P - t) @ R / s                  # targets and normals in model space
         nm = n @ R
         rows = [np.einsum("vc,vck->vk", nm, J) * sw[:, None],
