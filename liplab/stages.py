@@ -274,7 +274,8 @@ def run_baseline(dataset, selection: Selection | None = None, *, executor=None,
 
 def run_train(dataset, selection: Selection | None = None, *, executor=None, overwrite: bool = False,
               out, regressor: str = "rbf", feature_set: str = "combined", rotation_compensation: bool = False,
-              centre: str = "none", sigma=None, lam=None, prototype_stride=None) -> StageReport:
+              centre: str = "none", shrinkage: float = 1.0, sigma=None, lam=None,
+              prototype_stride=None) -> StageReport:
     """§5.2: train a correction model on the selected training takes and save it to ``out``."""
     from liplab.correction import train
 
@@ -282,7 +283,7 @@ def run_train(dataset, selection: Selection | None = None, *, executor=None, ove
     with _Timer() as t:
         cm, info = train(dataset, subjects=sel.subjects_csv, takes=sel.takes_csv or "train_*", regressor=regressor,
                          feature_set=feature_set, rotation_compensation=rotation_compensation, centre=centre,
-                         sigma=sigma, lam=lam, prototype_stride=prototype_stride, out=out, overwrite=overwrite, executor=executor)
+                         shrinkage=shrinkage, sigma=sigma, lam=lam, prototype_stride=prototype_stride, out=out, overwrite=overwrite, executor=executor)
     rows = [TakeRow(*g.split("/", 1), "written") for g in cm.train_groups_]
     return StageReport("train", rows, t.seconds, info={**info, "out": str(out)})
 

@@ -11,7 +11,8 @@ write the model as .npz + JSON metadata.
 
 Examples:
   liplab train datasets/default --subjects S1,S2,S3,S4 --out models/ms.npz
-  liplab train datasets/default --subjects S1 --regressor affine --features pca --out models/s1_affine.npz"""
+  liplab train datasets/default --subjects S1 --regressor affine --features pca --out models/s1_affine.npz
+  liplab train datasets/default --subjects S1,S2,S3 --centre subject --shrinkage 0.7 --out models/gr.npz"""
 
 
 def add_arguments(p):
@@ -26,6 +27,10 @@ def add_arguments(p):
                    help="subject: features minus each subject's feature centre (the median over its training "
                         "takes, or over all its takes when it has none; monocular inputs only) — for a model "
                         "applied to people it was not trained on (the GR regressor). Default none")
+    p.add_argument("--shrinkage", type=float, default=1.0,
+                   help="in (0, 1]: the predicted layer moved only this share of the way from the tracker to the "
+                        "prediction (liplab's GR models use 0.7, chosen leave-one-subject-out on training takes, "
+                        "for people the model was not trained on). Default 1 (the full prediction)")
     p.add_argument("--sigma", type=float, nargs="*", default=None, help="RBF width(s) to try (default: a grid)")
     p.add_argument("--lam", type=float, nargs="*", default=None, help="ridge λ value(s) to try (default: a grid)")
     p.add_argument("--prototype-stride", type=int, nargs="*", default=None,
@@ -45,7 +50,7 @@ def run(args) -> int:
     with executor_of(args) as executor:      # one cluster for every stride's sweep
         report = run_train(args.dataset, Selection.of(args.subjects, args.takes), executor=executor,
                            overwrite=args.overwrite, out=args.out, regressor=args.regressor, feature_set=args.features,
-                           rotation_compensation=args.rotation_compensation, centre=args.centre, sigma=args.sigma, lam=args.lam,
+                           rotation_compensation=args.rotation_compensation, centre=args.centre, shrinkage=args.shrinkage, sigma=args.sigma, lam=args.lam,
                            prototype_stride=args.prototype_stride)
     info = report.info
     params = ", ".join(f"{k} = {v:g}" for k, v in info["params"].items())

@@ -30,6 +30,14 @@ MODEL_KIND = "liplab-correction"
 REGRESSORS = ("rbf", "affine")
 #: feature centring: none, or minus the subject's feature centre (:func:`liplab.correction.data.feature_centre`)
 CENTRES = ("none", "subject")
+#: shrinkage of a regressor applied to people it was not trained on (the GR models of
+#: :func:`liplab.evaluation.experiments.standard_specs`): the predicted layer moved this share of the way
+#: from "no correction" (the tracker) to the prediction. Chosen by leave-one-subject-out on the
+#: *training* takes of the default world's training subjects (train on three, correct the fourth's
+#: training takes, lip error against the true correspondence; no test take read): gain over Base
+#: 10.5% at 1.0, 11.0 / 11.8 / 12.2 / 12.1 / 11.6% at 0.5 / 0.6 / 0.7 / 0.8 / 0.9. A generic regressor
+#: is most wrong on a new person exactly where it is most confident, so its full step overshoots.
+GENERIC_SHRINKAGE = 0.7
 
 
 @dataclass
@@ -147,11 +155,14 @@ class CorrectionModel(BaseEstimator):
     :meth:`fit`; fitted attributes end in ``_``. ``sigma`` and ``prototype_stride`` are used by the
     RBF network only. Choosing them is :class:`LayerSearchCV`'s job. ``centre``: the features'
     centring (:data:`CENTRES`; ``"subject"`` for a regressor that must transfer to new people).
+    ``shrinkage`` in (0, 1]: :meth:`predict_layer` returns ``I + shrinkage (y - I)`` in the 9-scalar
+    encoding (``I`` the identity layer, "no correction"): 1 is the regressor's own prediction,
+    smaller values pull it toward the tracker (:data:`GENERIC_SHRINKAGE` for new people).
     """
 
     def __init__(self, regressor: str = "rbf", feature_set: str = "combined", rotation_compensation: bool = False,
                  sigma: float = 1.0, lam: float = 0.1, prototype_stride: int = 10, clip_frames: int = 20,
-                 centre: str = "none"):
+                 centre: str = "none", shrinkage: float = 1.0):
         self.regressor = regressor
         self.feature_set = feature_set
         self.rotation_compensation = rotation_compensation
@@ -160,6 +171,7 @@ class CorrectionModel(BaseEstimator):
         self.lam = lam
         self.prototype_stride = prototype_stride
         self.clip_frames = clip_frames
+        self.shrinkage = shrinkage
 
     def _check_params(self) -> None:
         if self.regressor not in REGRESSORS:
@@ -168,6 +180,8 @@ class CorrectionModel(BaseEstimator):
             raise InputError(f"unknown feature set '{self.feature_set}'; valid: {', '.join(FEATURE_SETS)}")
         if self.centre not in CENTRES:
             raise InputError(f"unknown feature centring '{self.centre}'; valid: {', '.join(CENTRES)}")
+        if not (isinstance(self.shrinkage, (int, float)) and 0.0 < float(self.shrinkage) <= 1.0):
+            raise InputError(f"shrinkage must be a number in (0, 1], got {self.shrinkage!r}")
 
     def make_extractor(self, model: FaceModel) -> FeatureExtractor:
         self._check_params()
@@ -203,11 +217,20 @@ class CorrectionModel(BaseEstimator):
         out = {"lam": float(self.lam)}
         if self.regressor == "rbf":
             out = {"sigma": float(self.sigma), **out, "prototype_stride": int(self.prototype_stride)}
+        if float(self.shrinkage) != 1.0:
+            out["shrinkage"] = float(self.shrinkage)
         return out
 
     def predict_layer(self, X: np.ndarray) -> np.ndarray:
-        """(F, T_mask, 9) predicted correction layer."""
-        return self.reg_.predict(X).reshape(len(X), -1, 9)
+        """(F, T_mask, 9) predicted correction layer (shrunk toward the identity layer when
+        ``shrinkage`` < 1)."""
+        y = self.reg_.predict(X).reshape(len(X), -1, 9)
+        if float(self.shrinkage) == 1.0:
+            return y
+        from liplab.geometry.gradients import IDENTITY_LAYER
+
+        I = IDENTITY_LAYER.astype(y.dtype)
+        return I + y.dtype.type(self.shrinkage) * (y - I)
 
     def ood_score(self, X: np.ndarray) -> np.ndarray:
         """(F,) distance to the nearest prototype in standardized feature space (RMS per feature)."""
@@ -227,7 +250,7 @@ class CorrectionModel(BaseEstimator):
         meta = {"kind": MODEL_KIND, "regressor": self.regressor, **self.extractor_.meta(),
                 "params": self.params_, "topology_hash": self.topology_hash_, "n_train": self.n_train_,
                 "train_groups": self.train_groups_, "prototype_stride": int(self.prototype_stride),
-                "clip_frames": int(self.clip_frames), **(extra_meta or {})}
+                "clip_frames": int(self.clip_frames), "shrinkage": float(self.shrinkage), **(extra_meta or {})}
         return save_model(path, arrays, meta, overwrite=overwrite)
 
     @classmethod
@@ -244,7 +267,8 @@ class CorrectionModel(BaseEstimator):
         p = meta["params"]
         self = cls(meta["regressor"], meta["feature_set"], rotation_compensation=meta["rotation_compensation"],
                    sigma=float(p.get("sigma", 1.0)), lam=float(p["lam"]), prototype_stride=int(meta["prototype_stride"]),
-                   clip_frames=int(meta.get("clip_frames", 20)), centre=str(meta.get("centre", "none")))
+                   clip_frames=int(meta.get("clip_frames", 20)), centre=str(meta.get("centre", "none")),
+                   shrinkage=float(meta.get("shrinkage", 1.0)))
         self.extractor_ = FeatureExtractor.from_arrays(arrays, meta)
         kind = regress.RBFNetwork if meta["regressor"] == "rbf" else regress.AffineRegressor
         self.reg_ = kind.from_arrays(arrays, prefix="reg_")

@@ -110,9 +110,9 @@ def write_corrected(take, name: str, V: np.ndarray, ood: np.ndarray, corrected: 
 
 
 def train(dataset, *, subjects: str | None, takes: str | None = "train_*", regressor: str = "rbf",
-          feature_set: str = "combined", rotation_compensation: bool = False, centre: str = "none", sigma=None,
-          lam=None, prototype_stride=None, out: str | Path, overwrite: bool = False, executor=None,
-          temporal_cv: bool = True) -> tuple[CorrectionModel, dict]:
+          feature_set: str = "combined", rotation_compensation: bool = False, centre: str = "none",
+          shrinkage: float = 1.0, sigma=None, lam=None, prototype_stride=None, out: str | Path,
+          overwrite: bool = False, executor=None, temporal_cv: bool = True) -> tuple[CorrectionModel, dict]:
     """Train a correction model on the chosen takes and save it (`liplab train`); the grids
     ``sigma``/``lam``/``prototype_stride`` (None: the defaults, one value: fixed) go to
     :class:`LayerSearchCV`. ``temporal_cv``: also choose the temporal smoother and the OOD fallback
@@ -125,7 +125,8 @@ def train(dataset, *, subjects: str | None, takes: str | None = "train_*", regre
     out = Path(out)
     ds, pairs = select_takes(dataset, subjects=subjects, takes=takes, kinds=("train",))
     model = load_face_model(ds.root)
-    est = CorrectionModel(regressor, feature_set, rotation_compensation=rotation_compensation, centre=centre)
+    est = CorrectionModel(regressor, feature_set, rotation_compensation=rotation_compensation, centre=centre,
+                          shrinkage=shrinkage)
     fx = est.make_extractor(model)
     contexts: dict = {}
     data = collect(ds, pairs, fx, model, contexts=contexts)

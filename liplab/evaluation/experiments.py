@@ -5,7 +5,8 @@ takes), **MS** multi-person (trained on the training subjects, tested on any of 
 generalization (the test subject left out of training; for subjects never trained on, the GR
 model trained on every training subject). GR models centre the features on each subject
 (:func:`liplab.correction.data.feature_centre`), so what is constant for a person does not have to
-transfer; PS and MS, which see the test subject in training, use the raw features. Models are
+transfer, and shrink their prediction toward the tracker (:data:`liplab.correction.model.GENERIC_SHRINKAGE`);
+PS and MS, which see the test subject in training, use the raw features and their full prediction. Models are
 cached under ``<dataset>/models/<name>.npz`` with a key of their recipe, the dataset's provenance
 and the code, so a rerun trains only what changed.
 """
@@ -35,11 +36,14 @@ class ModelSpec:
     centre: str = "none"
     #: share of each training take's clips used (the learning curve); 1.0 = all of them
     fraction: float = 1.0
+    #: the model's ``shrinkage`` (:class:`liplab.correction.CorrectionModel`); 1.0 = its full prediction
+    shrinkage: float = 1.0
 
     def key(self, ds_key: str, code_key: str) -> str:
         d = asdict(self)
-        if d["fraction"] == 1.0:     # the key of a full-data model is what it was before fractions existed
-            del d["fraction"]
+        for k in ("fraction", "shrinkage"):     # a default keeps the key it had before the field existed
+            if d[k] == 1.0:
+                del d[k]
         return hashlib.sha256(json.dumps([d, ds_key, code_key], sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -92,7 +96,10 @@ def role_takes(ds, role: str, subjects=None) -> list[tuple[str, str]]:
 
 def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, ModelSpec]:
     """PS per training subject, MS on all training subjects, GR leaving each one out (subject-centred
-    features) and ``gr:all`` (GR on every training subject: the GR model of subjects never trained on)."""
+    features, prediction shrunk by :data:`~liplab.correction.model.GENERIC_SHRINKAGE`) and ``gr:all``
+    (GR on every training subject: the GR model of subjects never trained on)."""
+    from liplab.correction.model import GENERIC_SHRINKAGE
+
     subs = train_subjects(ds)
     if not subs:
         raise InputError(f"{ds.root}: no trainable subject has training takes (role train in the manifest)")
@@ -102,9 +109,9 @@ def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, 
         others = tuple(x for x in subs if x != s)
         if others:
             specs[f"gr:{s}"] = ModelSpec(f"gr_no{s}_{regressor}_{feature_set}", regressor, feature_set, others,
-                                         centre="subject")
+                                         centre="subject", shrinkage=GENERIC_SHRINKAGE)
     specs["gr:all"] = ModelSpec(f"gr_all_{regressor}_{feature_set}", regressor, feature_set, tuple(subs),
-                                centre="subject")
+                                centre="subject", shrinkage=GENERIC_SHRINKAGE)
     return specs
 
 
@@ -249,7 +256,7 @@ class Experiment:
                                 for d in self.train_data(s, spec.feature_set, spec.rotation_compensation, spec.centre)],
                                spec.fraction)
         est = CorrectionModel(spec.regressor, spec.feature_set, rotation_compensation=spec.rotation_compensation,
-                              centre=spec.centre)
+                              centre=spec.centre, shrinkage=spec.shrinkage)
         search = LayerSearchCV(est).fit(data, self.model,
                                         self._extractor(spec.feature_set, spec.rotation_compensation, spec.centre),
                                         executor=self.executor)
