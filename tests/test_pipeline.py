@@ -177,3 +177,24 @@ def test_profiles_read_reports_written_before_run_json(tmp_path):
     pipeline.write_readme(tmp_path, runner, tmp_path / "ds", 100.0, "default")
     text = pipeline.write_profiles(tmp_path).read_text()
     assert "| of which stages run (not cached) | 90 | 1500 |" in text and "| test frames (Table 1) | 480 | 800 |" in text
+
+
+def test_readme_of_a_run_on_an_existing_dataset_names_that_command_and_its_profile(tmp_path):
+    """`liplab reproduce --dataset D` did not generate D: its README says so, and run.json carries the
+    dataset's own profile (it once said `--profile default` for a paper-scale dataset)."""
+    import json
+
+    runner = pipeline.StageRunner(tmp_path / "markers")
+    runner.seconds.update({"protocols": 900.0})
+    runner.cached["protocols"] = True
+    out = tmp_path / "reports" / "paper"
+    out.mkdir(parents=True)
+    text = pipeline.write_readme(out, runner, tmp_path / "datasets" / "paper", 12.0, "paper", generated=False).read_text()
+    assert "liplab reproduce --dataset" in text and "--profile" not in text and "(profile paper, from its provenance)" in text
+    assert json.loads((out / "run.json").read_text())["profile"] == "paper"
+    (out / "run.json").unlink()                       # read back from the README alone, as for older runs
+    info = pipeline._run_info(out)
+    assert info["profile"] == "paper" and info["stages"]["protocols"] == {"seconds": 900.0, "peak_gib": 0.0,
+                                                                           "cached": True}
+    gen = pipeline.write_readme(out, runner, tmp_path / "datasets" / "paper", 12.0, "paper").read_text()
+    assert "`liplab reproduce --profile paper` (`make reproduce PROFILE=paper`)" in gen
