@@ -25,7 +25,7 @@ INNER_LIP_LANDMARKS = np.arange(60, 68)     # iBUG 68: the inner lip contour
 
 
 #: §4.1 settings, chosen on the *training* subjects' reference captures (embedding error against the
-#: world's truth, evaluation only; `liplab evaluate registration`): the detected landmarks are off by
+#: world's truth, evaluation only; `reports/ladder.md`, "Registration"): the detected landmarks are off by
 #: ~0.1 cm, so they only seed a stiff registration that the dense closest points and the lip lines finish
 REGISTRATION_STIFFNESS = (10.0, 3.0, 1.0)
 REGISTRATION_LANDMARK_WEIGHT = 10.0

@@ -35,8 +35,9 @@ CENTRES = ("none", "subject")
 #: from "no correction" (the tracker) to the prediction. Chosen by leave-one-subject-out on the
 #: *training* takes of the default world's training subjects (train on three, correct the fourth's
 #: training takes, lip error against the true correspondence; no test take read): gain over Base
-#: 10.5% at 1.0, 11.0 / 11.8 / 12.2 / 12.1 / 11.6% at 0.5 / 0.6 / 0.7 / 0.8 / 0.9. A generic regressor
-#: is most wrong on a new person exactly where it is most confident, so its full step overshoots.
+#: 10.5% at 1.0, 11.0 / 11.8 / 12.2 / 12.1 / 11.6% at 0.5 / 0.6 / 0.7 / 0.8 / 0.9: on a person it was
+#: not trained on, the regressor's full step overshoots (the σ/λ cross-validation, within the people
+#: trained on, cannot see that).
 GENERIC_SHRINKAGE = 0.7
 
 
