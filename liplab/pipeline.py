@@ -412,7 +412,7 @@ def write_profiles(top: Path) -> Path | None:
         f"{sum(v['seconds'] for v in r['stages'].values()):.0f}" for r in runs) + " |")
     rows.append("| peak memory (GiB) | " + " | ".join(f"{r['peak_gib']:.2f}" for r in runs) + " |")
     lines = ["# liplab reports: the profiles side by side", "",
-             "Each profile's reports are in their own folder (written by `liplab reproduce --profile NAME`); every "
+             "Each profile's reports are in their own folder (written by `liplab reproduce`; its README says how); every "
              "figure below is read from that folder's CSV files and `run.json` (its README for runs made before "
              "run.json existed). Errors in cm, primary metric (true "
              "correspondence on synthetic data). Regenerate: `liplab reproduce --profiles-only` (also written at "

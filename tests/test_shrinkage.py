@@ -74,9 +74,13 @@ def test_shrinkage_survives_the_model_file_and_an_old_file_loads_as_one(fitted, 
     save_model(tmp_path / "old.npz", arrays, meta)
     old = CorrectionModel.load(tmp_path / "old.npz", model=model)
     assert old.shrinkage == 1.0 and "shrinkage" not in old.params_
+    for bad in ("half", 2.0, True):           # a damaged file: one clear error, not a crash or a silent blow-up
+        save_model(tmp_path / "bad.npz", arrays, {**meta, "shrinkage": bad}, overwrite=True)
+        with pytest.raises(InputError, match=r"bad\.npz: shrinkage must be"):
+            CorrectionModel.load(tmp_path / "bad.npz", model=model)
 
 
-@pytest.mark.parametrize("bad", [0.0, -0.5, 1.5, "half", None])
+@pytest.mark.parametrize("bad", [0.0, -0.5, 1.5, "half", None, True, np.float32(2.0)])
 def test_bad_shrinkage_is_refused_before_any_work(fitted, bad):
     model, _, _ = fitted
     with pytest.raises(InputError, match="shrinkage"):

@@ -11,6 +11,7 @@ Model files are ``.npz`` + JSON (:mod:`liplab.modelio`), never pickle.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -181,7 +182,8 @@ class CorrectionModel(BaseEstimator):
             raise InputError(f"unknown feature set '{self.feature_set}'; valid: {', '.join(FEATURE_SETS)}")
         if self.centre not in CENTRES:
             raise InputError(f"unknown feature centring '{self.centre}'; valid: {', '.join(CENTRES)}")
-        if not (isinstance(self.shrinkage, (int, float)) and 0.0 < float(self.shrinkage) <= 1.0):
+        if isinstance(self.shrinkage, bool) or not isinstance(self.shrinkage, numbers.Real) \
+                or not 0.0 < float(self.shrinkage) <= 1.0:
             raise InputError(f"shrinkage must be a number in (0, 1], got {self.shrinkage!r}")
 
     def make_extractor(self, model: FaceModel) -> FeatureExtractor:
@@ -269,7 +271,11 @@ class CorrectionModel(BaseEstimator):
         self = cls(meta["regressor"], meta["feature_set"], rotation_compensation=meta["rotation_compensation"],
                    sigma=float(p.get("sigma", 1.0)), lam=float(p["lam"]), prototype_stride=int(meta["prototype_stride"]),
                    clip_frames=int(meta.get("clip_frames", 20)), centre=str(meta.get("centre", "none")),
-                   shrinkage=float(meta.get("shrinkage", 1.0)))
+                   shrinkage=meta.get("shrinkage", 1.0))
+        try:        # a damaged or hand-edited file: the same one-line error as a bad argument
+            self._check_params()
+        except InputError as err:
+            raise InputError(f"model file {path}: {err}") from None
         self.extractor_ = FeatureExtractor.from_arrays(arrays, meta)
         kind = regress.RBFNetwork if meta["regressor"] == "rbf" else regress.AffineRegressor
         self.reg_ = kind.from_arrays(arrays, prefix="reg_")
