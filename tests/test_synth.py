@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from liplab.errors import InputError
 from liplab.synth import face as fm
@@ -103,6 +105,35 @@ def test_performance_deterministic_and_categorized():
     assert a[1][0] == "neutral"                     # takes start at the neutral pose
     with pytest.raises(InputError):
         pf.performance(["dance"], 20, np.random.default_rng(0))
+
+
+@given(seed=st.integers(0, 2**32 - 1))
+@settings(max_examples=40, deadline=None)
+def test_a_scripted_rolling_take_rolls_each_lip_in_and_out(seed):
+    """A training session is directed: its first two rolling key poses already cover all four roll
+    kinds (a random draw left subjects of the default world without one, and their person-specific
+    models extrapolated on it)."""
+    rng = np.random.default_rng(seed)
+    script = pf.roll_script(rng)
+    assert sorted(script) == sorted([("in", "in"), ("out", "out"), ("in", "out"), ("out", "in")])
+    (u0, l0), (u1, l1) = script[:2]
+    assert u0 != u1 and l0 != l1
+    poses = [pf.sample_pose("rolling", rng, roll=r) for r in script[:2]]
+    for kind in pf.ROLL_KINDS:
+        assert max(p[pf.I[kind]] for p in poses) >= 0.4
+    # never in and out of the same lip in one pose
+    for p in poses:
+        for lip in ("upper", "lower"):
+            assert min(p[pf.I[f"roll_in_{lip}"]], p[pf.I[f"roll_out_{lip}"]]) == 0.0
+
+
+def test_scripting_changes_only_the_rolling_family():
+    for fam in ("pucker", "sticky", "speech", "mixed"):
+        a = pf.performance([fam], 40, np.random.default_rng(5))
+        b = pf.performance([fam], 40, np.random.default_rng(5), scripted=True)
+        assert np.array_equal(a[0], b[0]) and a[1] == b[1]
+    C, _ = pf.performance(["rolling"], 40, np.random.default_rng(5), scripted=True)
+    assert all(C[:, pf.I[k]].max() >= 0.4 for k in pf.ROLL_KINDS)
 
 
 def test_recipe_validation(tmp_path):

@@ -179,7 +179,10 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
             poses = np.eye(4)[None]
         else:
             # test and outdoor takes are short mixtures: one or two key poses per phenomenon
-            pace = {} if spec.kind == "train" else {"poses": (1, 3), "hold": (3, 7), "trans": (4, 7)}
+            # training takes are directed (the rolling take walks through every roll kind, so no subject's
+            # training misses one); test and outdoor takes are short unscripted mixtures: one or two
+            # key poses per phenomenon
+            pace = {"scripted": True} if spec.kind == "train" else {"poses": (1, 3), "hold": (3, 7), "trans": (4, 7)}
             C, cats = pf.performance(spec.families, spec.n_frames, rng_perf, **pace)
             poses = pf.head_motion(len(C), _rng(rec, *spec.seed, 1), rot_deg=float(cond.get("head_rot_deg", 4.0)),
                                    trans_cm=float(cond.get("head_trans_cm", 0.8)))

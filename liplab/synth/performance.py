@@ -49,17 +49,43 @@ def _pose(**kw) -> np.ndarray:
     return c
 
 
-def sample_pose(family: str, rng: np.random.Generator) -> np.ndarray:
-    """One key pose (N_CONTROLS,) of a family."""
+ROLL_KINDS = ("roll_in_upper", "roll_in_lower", "roll_out_upper", "roll_out_lower")
+
+
+def roll_script(rng: np.random.Generator) -> list[tuple[str, str]]:
+    """The four (upper, lower) roll combinations in the order a capture director asks for them.
+
+    The first two are complementary ((in, in) then (out, out), or (in, out) then (out, in), in a random
+    order), so the first two key poses of a scripted rolling take already roll each lip in and out; the
+    other two follow in a random order.
+    """
+    pairs = [[("in", "in"), ("out", "out")], [("in", "out"), ("out", "in")]]
+    first = int(rng.integers(2))
+    a, b = pairs[first], pairs[1 - first]
+    return [a[i] for i in rng.permutation(2)] + [b[i] for i in rng.permutation(2)]
+
+
+def sample_pose(family: str, rng: np.random.Generator, *, roll: tuple[str, str] | None = None) -> np.ndarray:
+    """One key pose (N_CONTROLS,) of a family.
+
+    ``roll`` (rolling only): the (upper, lower) directions, "in" or "out", of a scripted pose that
+    rolls both lips; without it the roll kinds are a random draw.
+    """
     u = rng.uniform
     if family == "neutral":
         return _pose(jaw_open=u(0, 0.08), smile_L=u(0, 0.06), smile_R=u(0, 0.06))
     if family == "rolling":
         c = np.zeros(fm.N_CONTROLS)
-        kinds = ["roll_in_upper", "roll_in_lower", "roll_out_upper", "roll_out_lower"]
-        first = rng.choice(kinds)
-        c[I[first]] = u(0.55, 1.0)
-        if rng.random() < 0.5:     # often both lips, never in and out of the same lip
+        kinds = list(ROLL_KINDS)
+        if roll is not None:
+            upper, lower = (f"roll_{d}_{lip}" for d, lip in zip(roll, ("upper", "lower")))
+            first, second = (upper, lower) if rng.random() < 0.5 else (lower, upper)
+            c[I[first]] = u(0.55, 1.0)
+            c[I[second]] = u(0.4, 1.0)
+        else:
+            first = rng.choice(kinds)
+            c[I[first]] = u(0.55, 1.0)
+        if roll is None and rng.random() < 0.5:     # often both lips, never in and out of the same lip
             same_lip = first.split("_")[-1]
             other = [k for k in kinds if not k.endswith(same_lip)]
             c[I[rng.choice(other)]] = u(0.4, 1.0)
@@ -135,11 +161,13 @@ def speech_curve(n_frames: int, rng: np.random.Generator) -> np.ndarray:
 
 def performance(families: list[str], n_frames: int, rng: np.random.Generator, *,
                 poses: tuple[int, int] = (2, 4), hold: tuple[int, int] = (5, 12),
-                trans: tuple[int, int] = (5, 10)) -> tuple[np.ndarray, list[str]]:
+                trans: tuple[int, int] = (5, 10), scripted: bool = False) -> tuple[np.ndarray, list[str]]:
     """Control curves (n_frames, N_CONTROLS) and per-frame categories for a take.
 
     The take cycles through ``families``; each contributes key poses (or a viseme sequence for
-    ``speech``); the take starts and ends at the neutral pose.
+    ``speech``); the take starts and ends at the neutral pose. ``scripted`` (a training session
+    directed from a script): the rolling key poses walk through :func:`roll_script`, so a short
+    rolling take rolls each lip in and out within its first two poses; otherwise they are a random draw.
     """
     if n_frames < 4:
         raise InputError(f"a take needs at least 4 frames, got {n_frames}")
@@ -150,6 +178,7 @@ def performance(families: list[str], n_frames: int, rng: np.random.Generator, *,
     neutral = np.zeros(fm.N_CONTROLS)
     k = 0
     total = 0
+    script: list[tuple[str, str]] = []
     while total < n_frames:
         fam = families[k % len(families)]
         k += 1
@@ -157,6 +186,16 @@ def performance(families: list[str], n_frames: int, rng: np.random.Generator, *,
             seg = speech_curve(int(rng.integers(12, 24) * poses[1] // 2), rng)
             seg = np.concatenate([keyframe_curve([neutral, seg[0]], rng, hold=(1, 2)), seg,
                                   keyframe_curve([seg[-1], neutral], rng, hold=(1, 2))])
+        elif scripted and fam == "rolling":
+            if not script:
+                script.extend(roll_script(rng))
+            keys = [neutral]
+            for _ in range(int(rng.integers(*poses))):
+                keys.append(sample_pose(fam, rng, roll=script.pop(0)))
+                if not script:
+                    script.extend(roll_script(rng))
+            keys.append(neutral)
+            seg = keyframe_curve(keys, rng, hold=hold, trans=trans)
         else:
             keys = [neutral] + [sample_pose(fam, rng) for _ in range(int(rng.integers(*poses)))] + [neutral]
             seg = keyframe_curve(keys, rng, hold=hold, trans=trans)
