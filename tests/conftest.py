@@ -50,6 +50,7 @@ def ensure_quick(subjects: str = "S1,S4,S5"):
     """Path of a quick-profile dataset of ``subjects`` generated once per code version (cached in the
     system temp folder, keyed by a hash of liplab/synth, liplab/dataset and the recipe)."""
     import fcntl
+    import shutil
     import tempfile
     from pathlib import Path
 
@@ -60,6 +61,11 @@ def ensure_quick(subjects: str = "S1,S4,S5"):
     out = base / f"quick-{subjects.replace(',', '')}-{_synth_key()}"
     with open(base / ".lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
+        # datasets of older code versions are dead weight (1.3 GB after a dozen): the two newest stay (another
+        # checkout of a nearby version may be reading one), older ones go
+        others = sorted((p for p in base.glob("quick-*") if p != out), key=lambda p: p.stat().st_mtime)
+        for old in others[:-2]:
+            shutil.rmtree(old, ignore_errors=True)
         if not (out / "dataset.usda").exists():
             recipe = Path(__file__).resolve().parents[1] / "datasets" / "default.toml"
             generate(recipe, out, profile="quick", subjects=subjects.split(","), overwrite=True)
