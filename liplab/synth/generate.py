@@ -178,7 +178,6 @@ def generate_take(world: World, subject_dir: Path, take, spec: TakeSpec, ident: 
             cats = ["neutral"]
             poses = np.eye(4)[None]
         else:
-            # test and outdoor takes are short mixtures: one or two key poses per phenomenon
             # training takes are directed (the rolling take walks through every roll kind, so no subject's
             # training misses one); test and outdoor takes are short unscripted mixtures: one or two
             # key poses per phenomenon

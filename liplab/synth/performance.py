@@ -76,19 +76,17 @@ def sample_pose(family: str, rng: np.random.Generator, *, roll: tuple[str, str] 
         return _pose(jaw_open=u(0, 0.08), smile_L=u(0, 0.06), smile_R=u(0, 0.06))
     if family == "rolling":
         c = np.zeros(fm.N_CONTROLS)
-        kinds = list(ROLL_KINDS)
         if roll is not None:
             upper, lower = (f"roll_{d}_{lip}" for d, lip in zip(roll, ("upper", "lower")))
             first, second = (upper, lower) if rng.random() < 0.5 else (lower, upper)
             c[I[first]] = u(0.55, 1.0)
             c[I[second]] = u(0.4, 1.0)
         else:
-            first = rng.choice(kinds)
+            first = rng.choice(ROLL_KINDS)
             c[I[first]] = u(0.55, 1.0)
-        if roll is None and rng.random() < 0.5:     # often both lips, never in and out of the same lip
-            same_lip = first.split("_")[-1]
-            other = [k for k in kinds if not k.endswith(same_lip)]
-            c[I[rng.choice(other)]] = u(0.4, 1.0)
+            if rng.random() < 0.5:     # often both lips, never in and out of the same lip
+                same_lip = first.split("_")[-1]
+                c[I[rng.choice([k for k in ROLL_KINDS if not k.endswith(same_lip)])]] = u(0.4, 1.0)
         if rng.random() < 0.5:
             c[I["jaw_open"]] = u(0.0, 0.3)
         if rng.random() < 0.4:
