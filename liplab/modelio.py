@@ -154,6 +154,19 @@ def _check_required(path: Path, arrays: dict, meta: dict) -> None:
         raise InputError(f"{path}: model array 'face_mask' must be a non-empty 1-D mask")
 
 
+def model_meta(path) -> dict | None:
+    """The metadata of a model file without reading its arrays (a cheap look at e.g. its cache key), or
+    None when the file is not a readable liplab model (:func:`load_model` says why)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if META_KEY not in z.files:
+                return None
+            meta = json.loads(str(z[META_KEY][()]))
+    except (OSError, ValueError, EOFError, KeyError, IndexError, TypeError, zipfile.BadZipFile, zlib.error):
+        return None
+    return meta if isinstance(meta, dict) else None
+
+
 def read_npz(path, what: str = "NPZ file") -> dict[str, np.ndarray]:
     """Every array of the ``.npz`` file ``path``, never unpickling anything; InputError (one line) saying
     what is wrong: missing, empty, a pickle or a single .npy instead of an NPZ, not a zip archive at all,

@@ -320,12 +320,36 @@ def write_readme(reports: Path, runner: StageRunner, dataset: Path, wall: float,
               f"{wall - ran:.0f} | |{' ' + detail if detail else ''} |",
               f"| total (this run, from process start) | {wall:.0f} | "
               f"{max(runner.peak_bytes.values(), default=0) / 2 ** 30:.2f} | |", ""]
+    by_protocol = protocol_seconds(reports)
+    if by_protocol and "protocols" in runner.seconds and not runner.cached.get("protocols"):
+        lines += ["## The protocols stage by protocol", "",
+                  "Wall time of each protocol in the order they ran (from each report's header). A protocol "
+                  "trains the models it needs first, so the first to use a model pays for its training.", "",
+                  "| protocol | seconds |", "|---|---:|"]
+        lines += [f"| [{n}]({n}.md) | {v:.0f} |" for n, v in by_protocol.items()]
+        lines += [f"| sum | {sum(by_protocol.values()):.0f} |", ""]
     run = {"profile": profile, "dataset": shown(dataset), "total_s": round(wall, 1),
            "peak_gib": round(max(runner.peak_bytes.values(), default=0) / 2 ** 30, 2),
            "stages": {k: {"seconds": round(v, 1), "peak_gib": round(runner.peak_bytes.get(k, 0) / 2 ** 30, 2),
                           "cached": bool(runner.cached.get(k))} for k, v in runner.seconds.items()}}
     atomic_write_text(reports / "run.json", json.dumps(run, indent=1) + "\n")
     return atomic_write_text(reports / "README.md", "\n".join(lines))
+
+
+def protocol_seconds(reports: Path) -> dict[str, float]:
+    """{protocol: wall seconds} of the protocol reports in ``reports`` (their headers' "Wall time N s"),
+    in the order ``liplab evaluate all`` runs them."""
+    import re
+
+    from liplab.evaluation.registry import protocol_names
+
+    out = {}
+    for name in protocol_names():
+        md = Path(reports) / f"{name}.md"
+        m = re.search(r"Wall time (\d+) s\.", md.read_text()) if md.is_file() else None
+        if m:
+            out[name] = float(m.group(1))
+    return out
 
 
 def _run_info(folder: Path) -> dict | None:

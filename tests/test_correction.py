@@ -140,6 +140,40 @@ def test_correction_learns_its_targets_on_unseen_takes(tracked):
     assert ms < 0.9 * base, (base, ms)
 
 
+def test_experiment_caches_give_what_a_fresh_computation_gives(tracked, tmp_path):
+    """Correcting a take computes its features only; asking for the layer later adds exactly the
+    layer a fresh experiment computes. A worker's second Experiment reuses the model read by the
+    first, until the file is replaced (retrained): then it reads the new one."""
+    import shutil
+
+    from liplab.dataset import Dataset
+    from liplab.evaluation import experiments as E
+
+    ds = Dataset.open(tracked)
+    models = tmp_path / "models"
+    spec = E.ModelSpec("ms_cache_test", "rbf", "combined", ("S1", "S4"))
+    exp = E.Experiment(ds, models_dir=models)
+    V = exp.corrected(spec, "S4", "test_01")
+    td = exp._test_data[("S4", "test_01", "combined", False, "none")]
+    assert td.Y is None                                   # correcting needs no truth layer
+    with_y = exp.test_data("S4", "test_01", "combined")
+    fresh = E.Experiment(ds, models_dir=models, force=False).test_data("S4", "test_01", "combined")
+    assert with_y.Y is not None and np.array_equal(with_y.Y, fresh.Y) and np.array_equal(with_y.X, fresh.X)
+    # the process cache: the same object for a second experiment, the same meshes
+    exp2 = E.Experiment(Dataset.open(tracked), models_dir=models)
+    loaded = exp2.get_model(spec)                         # read from the file exp trained
+    assert E.Experiment(Dataset.open(tracked), models_dir=models).get_model(spec) is loaded
+    assert np.array_equal(exp2.corrected(spec, "S4", "test_01"), V)
+    # a replaced file (same name, same key: a copy) is read again, not served from memory
+    path = models / f"{spec.name}.npz"
+    shutil.copy(path, tmp_path / "copy.npz")
+    (tmp_path / "copy.npz").replace(path)
+    exp3 = E.Experiment(Dataset.open(tracked), models_dir=models)
+    assert exp3.get_model(spec) is not loaded
+    assert np.array_equal(exp3.corrected(spec, "S4", "test_01"), V)
+    assert len(E._LOADED) <= E.LOADED_MODELS
+
+
 def test_evaluate_protocol_and_bad_subjects(tracked, tmp_path, cli):
     proto = tmp_path / "mini.toml"
     proto.write_text('protocol = "table1"\ntitle = "mini"\ntest_subjects = ["S1", "S4"]\nmethods = ["base", "ms"]\n')

@@ -113,6 +113,22 @@ def test_readme_reports_the_time_between_stages(tmp_path):
     assert "| synth | 100 | 1.00 | cached (from an earlier run) |" in text
 
 
+
+def test_readme_lists_the_protocols_by_wall_time(tmp_path):
+    """The protocols' own headers give the table; a cached protocols stage (times of another run) and
+    reports without a wall time give none."""
+    runner = pipeline.StageRunner(tmp_path / "markers")
+    runner.seconds.update({"protocols": 50.0})
+    runner.cached.update({"protocols": False})
+    (tmp_path / "table1.md").write_text("# Table 1\n\nRegenerate: `x`. Dataset: `d` (profile p, seed 1). Wall time 31 s.\n")
+    (tmp_path / "ladder.md").write_text("# Ladder\n\nRegenerate: `x`. Wall time 12 s.\n")
+    (tmp_path / "table2.md").write_text("# Table 2\n\nno time here\n")
+    text = pipeline.write_readme(tmp_path, runner, tmp_path / "ds", 60.0, "quick").read_text()
+    assert "| [ladder](ladder.md) | 12 |\n| [table1](table1.md) | 31 |\n| sum | 43 |" in text
+    assert "table2](table2.md)" not in text
+    runner.cached["protocols"] = True
+    assert "by protocol" not in pipeline.write_readme(tmp_path, runner, tmp_path / "ds", 60.0, "quick").read_text()
+
 def test_profiles_side_by_side(tmp_path, cli):
     """reports/ and reports/<profile>/ each keep run.json; reports/profiles.md puts them side by side."""
     import json

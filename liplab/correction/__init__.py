@@ -13,7 +13,8 @@ from liplab._lazy import lazy_exports
 if TYPE_CHECKING:  # what the lazy names below resolve to, for type checkers and the code keys' import closure
     from liplab.correction.correspond import correspond_subject, reference_landmarks  # noqa: F401
     from liplab.correction.data import (MONO, SubjectContext, TakeData, canonical_tracker,  # noqa: F401
-                                        canonical_truth, centre_takes, collect, face_mask, feature_centre,
+                                        canonical_truth, centre_takes, collect, correction_targets, face_mask,
+                                        feature_centre,
                                         load_face_model, raw_features,
                                         load_subject_context, neutral_shape, read_contour_maps, stable_vertices,
                                         take_data, tracker_identity, truth_world)
@@ -26,7 +27,7 @@ if TYPE_CHECKING:  # what the lazy names below resolve to, for type checkers and
 _EXPORTS = {
     "correspond": ("correspond_subject", "reference_landmarks"),
     "data": ("MONO", "SubjectContext", "TakeData", "canonical_tracker", "canonical_truth", "centre_takes", "collect",
-             "face_mask", "feature_centre", "load_face_model", "load_subject_context", "neutral_shape",
+             "correction_targets", "face_mask", "feature_centre", "load_face_model", "load_subject_context", "neutral_shape",
              "raw_features", "read_contour_maps", "stable_vertices", "take_data", "tracker_identity", "truth_world"),
     "model": ("MODEL_KIND", "CorrectionModel", "FeatureExtractor", "LayerSearchCV"),
     "stage": ("correct", "correct_take", "correct_take_task", "corrected_meshes", "make_reconstructor", "train",

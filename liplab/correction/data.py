@@ -209,6 +209,19 @@ def feature_centre(subject, ctx: SubjectContext, fx, known: dict | None = None) 
     return ctx.centres[key]
 
 
+def correction_targets(take, ctx: SubjectContext, C: np.ndarray | None = None) -> np.ndarray:
+    """(F, 9 T_mask) float32: the correction layer of a take's truth (eq. 1), from its canonical tracked
+    shapes ``C`` (read from the take when None) to its canonical truth."""
+    from liplab.geometry import correction_layer
+
+    if not ctx.has_correspondence:
+        raise InputError(f"subject {ctx.name} has no tracker↔HQ correspondence (run `liplab correspond` first)")
+    if C is None:
+        C, _, _ = canonical_tracker(take)
+    H = canonical_truth(take, ctx)
+    return correction_layer(C, H, ctx.model.faces, face_mask(ctx.model)).reshape(len(C), -1).astype(np.float32)
+
+
 def take_data(take, ctx: SubjectContext, fx, *, with_layer: bool = True,
               reconstructor=None) -> TakeData:
     """Features (and the correction layer when the take has a truth) of one take; ``fx`` is a fitted
@@ -221,12 +234,7 @@ def take_data(take, ctx: SubjectContext, fx, *, with_layer: bool = True,
             raise InputError(f"take {take.name}: subject-centred features need the take's subject (open it "
                              "through its dataset)")
         X = X - feature_centre(take.subject, ctx, fx)
-    Y = None
-    if with_layer:
-        H = canonical_truth(take, ctx)
-        from liplab.geometry import correction_layer
-
-        Y = correction_layer(C, H, ctx.model.faces, face_mask(ctx.model)).reshape(len(C), -1).astype(np.float32)
+    Y = correction_targets(take, ctx, C) if with_layer else None
     return TakeData(ctx.name, take.name, X, Y, valid, take.categories() or [""] * len(C))
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -113,6 +114,39 @@ def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, 
     specs["gr:all"] = ModelSpec(f"gr_all_{regressor}_{feature_set}", regressor, feature_set, tuple(subs),
                                 centre="subject", shrinkage=GENERIC_SHRINKAGE)
     return specs
+
+
+#: models read from the model cache in this process, newest last, by (file identity, cache key): the
+#: worker tasks of the protocols build a fresh :class:`Experiment` per take, and the takes of one
+#: protocol (and the next) mostly need the same few models, so a worker reads each of them once
+#: instead of once per take. A file replaced on disk (retrained) has another identity.
+_LOADED: "OrderedDict[tuple, object]" = OrderedDict()
+#: at most this many models stay loaded (one is ~150 MB at the default scale): MS and one subject's PS and GR
+LOADED_MODELS = 4
+
+
+def _loaded_model(path: Path, key: str, face_model):
+    """The CorrectionModel cached at ``path`` when its ``cache_key`` is ``key`` (from this process's
+    recently loaded models when the file is the one loaded), else None."""
+    from liplab.correction import CorrectionModel
+    from liplab.io_utils import file_identity
+    from liplab.modelio import model_meta
+
+    ident = (str(Path(path).resolve()), file_identity(path), key, face_model.topology_hash)
+    if ident in _LOADED:
+        _LOADED.move_to_end(ident)
+        return _LOADED[ident]
+    meta = model_meta(path)                 # the key only: the arrays are read once, below
+    if meta is None or meta.get("cache_key") != key:
+        return None
+    try:
+        cm = CorrectionModel.load(path, model=face_model)
+    except InputError:
+        return None
+    _LOADED[ident] = cm
+    while len(_LOADED) > LOADED_MODELS:
+        _LOADED.popitem(last=False)
+    return cm
 
 
 #: the code a trained model depends on: the import closure of the correction package
@@ -220,38 +254,43 @@ class Experiment:
 
     def test_data(self, subject: str, take: str, feature_set: str, rc: bool = False, *, with_layer: bool = True,
                   centre: str = "none"):
+        """TakeData of a test take (cached per take and extractor). ``with_layer``: with the correction
+        layer of its truth (``Y``), when it has one; correcting a take needs only the features, so an
+        entry cached without its layer gets it added when a caller asks for it."""
         key = (subject, take, feature_set, rc, centre)
-        if key not in self._test_data:
-            if centre != "none":
-                raw = self.test_data(subject, take, feature_set, rc, with_layer=with_layer)
-                self._test_data[key] = self._centred(subject, [raw], feature_set, rc, centre)[0]
-                return self._test_data[key]
-            from liplab.correction import collect
+        td = self._test_data.get(key)
+        if td is not None and (td.Y is not None or not with_layer):
+            return td
+        if centre != "none":
+            raw = self.test_data(subject, take, feature_set, rc, with_layer=with_layer)
+            self._test_data[key] = self._centred(subject, [raw], feature_set, rc, centre)[0]
+            return self._test_data[key]
+        from liplab.correction import collect, correction_targets
 
-            sub = self.ds.subject(subject)
-            self._test_data[key] = collect(self.ds, [(sub, take)], self._extractor(feature_set, rc), self.model,
-                                           with_layer=with_layer and "GroundTruth" in sub.take(take).meshes(),
-                                           contexts=self.contexts)[0]
+        sub = self.ds.subject(subject)
+        tk = sub.take(take)
+        has_truth = "GroundTruth" in tk.meshes()
+        if td is not None:                      # features cached; the layer is asked for now
+            if has_truth:
+                td = self._test_data[key] = dataclasses.replace(td, Y=correction_targets(tk, self.contexts[subject]))
+            return td
+        self._test_data[key] = collect(self.ds, [(sub, take)], self._extractor(feature_set, rc), self.model,
+                                       with_layer=with_layer and has_truth, contexts=self.contexts)[0]
         return self._test_data[key]
 
     # ---------------------------------------------------------------- models
     def get_model(self, spec: ModelSpec):
         from liplab.correction import CorrectionModel, LayerSearchCV
-        from liplab.modelio import load_model
 
         if spec.name in self._models:
             return self._models[spec.name]
         path = self.models_dir / f"{spec.name}.npz"
         key = spec.key(self.ds_key, self.code_key)
         if path.exists() and not self.force:
-            try:
-                _, meta = load_model(path)
-                if meta.get("cache_key") == key:
-                    cm = CorrectionModel.load(path, model=self.model)
-                    self._models[spec.name] = cm
-                    return cm
-            except InputError:
-                pass
+            cm = _loaded_model(path, key, self.model)
+            if cm is not None:
+                self._models[spec.name] = cm
+                return cm
         data = subsample_clips([d for s in spec.subjects
                                 for d in self.train_data(s, spec.feature_set, spec.rotation_compensation, spec.centre)],
                                spec.fraction)
@@ -290,7 +329,8 @@ class Experiment:
         from liplab.correction import canonical_tracker, corrected_meshes, write_corrected
 
         cm = self.get_model(spec)
-        td = self.test_data(subject, take, spec.feature_set, spec.rotation_compensation, centre=spec.centre)
+        td = self.test_data(subject, take, spec.feature_set, spec.rotation_compensation, with_layer=False,
+                            centre=spec.centre)
         tk = self.ds.subject(subject).take(take)
         C, poses, _ = canonical_tracker(tk)
         rec = self.reconstructor(self.contexts[subject], cm.face_mask_)
