@@ -142,12 +142,12 @@ def test_correction_learns_its_targets_on_unseen_takes(tracked):
 
 def test_experiment_caches_give_what_a_fresh_computation_gives(tracked, tmp_path):
     """Correcting a take computes its features only; asking for the layer later adds exactly the
-    layer a fresh experiment computes. A worker's second Experiment reuses the model read by the
-    first, until the file is replaced (retrained): then it reads the new one."""
-    import shutil
-
+    layer a fresh experiment computes. A model read back from the cache (its key read first, without
+    the arrays) corrects exactly as the trained one; a cached file whose key differs is retrained."""
     from liplab.dataset import Dataset
     from liplab.evaluation import experiments as E
+    from liplab.io_utils import file_identity
+    from liplab.modelio import model_meta
 
     ds = Dataset.open(tracked)
     models = tmp_path / "models"
@@ -157,21 +157,19 @@ def test_experiment_caches_give_what_a_fresh_computation_gives(tracked, tmp_path
     td = exp._test_data[("S4", "test_01", "combined", False, "none")]
     assert td.Y is None                                   # correcting needs no truth layer
     with_y = exp.test_data("S4", "test_01", "combined")
-    fresh = E.Experiment(ds, models_dir=models, force=False).test_data("S4", "test_01", "combined")
+    fresh = E.Experiment(ds, models_dir=models).test_data("S4", "test_01", "combined")
     assert with_y.Y is not None and np.array_equal(with_y.Y, fresh.Y) and np.array_equal(with_y.X, fresh.X)
-    # the process cache: the same object for a second experiment, the same meshes
-    exp2 = E.Experiment(Dataset.open(tracked), models_dir=models)
-    loaded = exp2.get_model(spec)                         # read from the file exp trained
-    assert E.Experiment(Dataset.open(tracked), models_dir=models).get_model(spec) is loaded
-    assert np.array_equal(exp2.corrected(spec, "S4", "test_01"), V)
-    # a replaced file (same name, same key: a copy) is read again, not served from memory
     path = models / f"{spec.name}.npz"
-    shutil.copy(path, tmp_path / "copy.npz")
-    (tmp_path / "copy.npz").replace(path)
-    exp3 = E.Experiment(Dataset.open(tracked), models_dir=models)
-    assert exp3.get_model(spec) is not loaded
-    assert np.array_equal(exp3.corrected(spec, "S4", "test_01"), V)
-    assert len(E._LOADED) <= E.LOADED_MODELS
+    assert model_meta(path)["cache_key"] == spec.key(exp.ds_key, exp.code_key)
+    assert model_meta(tmp_path / "missing.npz") is None
+    (tmp_path / "not_a_model.npz").write_bytes(b"PK\x03\x04 truncated")
+    assert model_meta(tmp_path / "not_a_model.npz") is None
+    before = file_identity(path)
+    exp2 = E.Experiment(Dataset.open(tracked), models_dir=models)
+    assert np.array_equal(exp2.corrected(spec, "S4", "test_01"), V)
+    assert file_identity(path) == before                                  # read back, not retrained
+    other = E.ModelSpec("ms_cache_test", "rbf", "combined", ("S1", "S4"), fraction=0.5)   # same file, other key
+    assert E._cached_model(path, other.key(exp.ds_key, exp.code_key), exp.model) is None
 
 
 def test_evaluate_protocol_and_bad_subjects(tracked, tmp_path, cli):

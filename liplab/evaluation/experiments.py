@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -116,37 +115,21 @@ def standard_specs(ds, *, regressor="rbf", feature_set="combined") -> dict[str, 
     return specs
 
 
-#: models read from the model cache in this process, newest last, by (file identity, cache key): the
-#: worker tasks of the protocols build a fresh :class:`Experiment` per take, and the takes of one
-#: protocol (and the next) mostly need the same few models, so a worker reads each of them once
-#: instead of once per take. A file replaced on disk (retrained) has another identity.
-_LOADED: "OrderedDict[tuple, object]" = OrderedDict()
-#: at most this many models stay loaded (one is ~150 MB at the default scale): MS and one subject's PS and GR
-LOADED_MODELS = 4
-
-
-def _loaded_model(path: Path, key: str, face_model):
-    """The CorrectionModel cached at ``path`` when its ``cache_key`` is ``key`` (from this process's
-    recently loaded models when the file is the one loaded), else None."""
+def _cached_model(path: Path, key: str, face_model):
+    """The CorrectionModel cached at ``path`` when its ``cache_key`` is ``key``, else None. The key is
+    read first without the arrays, so a stale model costs no read of its ~150 MB of weights and a
+    valid one is read once. (Keeping models in memory across the per-take worker tasks was tried:
+    it saved no measurable time and pushed the paper profile's peak memory from 7.5 to 8.3 GiB.)"""
     from liplab.correction import CorrectionModel
-    from liplab.io_utils import file_identity
     from liplab.modelio import model_meta
 
-    ident = (str(Path(path).resolve()), file_identity(path), key, face_model.topology_hash)
-    if ident in _LOADED:
-        _LOADED.move_to_end(ident)
-        return _LOADED[ident]
-    meta = model_meta(path)                 # the key only: the arrays are read once, below
+    meta = model_meta(path)
     if meta is None or meta.get("cache_key") != key:
         return None
     try:
-        cm = CorrectionModel.load(path, model=face_model)
+        return CorrectionModel.load(path, model=face_model)
     except InputError:
         return None
-    _LOADED[ident] = cm
-    while len(_LOADED) > LOADED_MODELS:
-        _LOADED.popitem(last=False)
-    return cm
 
 
 #: the code a trained model depends on: the import closure of the correction package
@@ -287,7 +270,7 @@ class Experiment:
         path = self.models_dir / f"{spec.name}.npz"
         key = spec.key(self.ds_key, self.code_key)
         if path.exists() and not self.force:
-            cm = _loaded_model(path, key, self.model)
+            cm = _cached_model(path, key, self.model)
             if cm is not None:
                 self._models[spec.name] = cm
                 return cm
