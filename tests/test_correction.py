@@ -143,7 +143,7 @@ def test_correction_learns_its_targets_on_unseen_takes(tracked):
 def test_experiment_caches_give_what_a_fresh_computation_gives(tracked, tmp_path):
     """Correcting a take computes its features only; asking for the layer later adds exactly the
     layer a fresh experiment computes. A model read back from the cache (its key read first, without
-    the arrays) corrects exactly as the trained one; a cached file whose key differs is retrained."""
+    the arrays) corrects exactly as the trained one and is not rewritten; a key that differs is not served."""
     from liplab.dataset import Dataset
     from liplab.evaluation import experiments as E
     from liplab.io_utils import file_identity

@@ -113,7 +113,6 @@ def test_readme_reports_the_time_between_stages(tmp_path):
     assert "| synth | 100 | 1.00 | cached (from an earlier run) |" in text
 
 
-
 def test_readme_lists_the_protocols_by_wall_time(tmp_path):
     """The protocols' own headers give the table; a cached protocols stage (times of another run) and
     reports without a wall time give none."""
@@ -128,6 +127,7 @@ def test_readme_lists_the_protocols_by_wall_time(tmp_path):
     assert "table2](table2.md)" not in text
     runner.cached["protocols"] = True
     assert "by protocol" not in pipeline.write_readme(tmp_path, runner, tmp_path / "ds", 60.0, "quick").read_text()
+
 
 def test_profiles_side_by_side(tmp_path, cli):
     """reports/ and reports/<profile>/ each keep run.json; reports/profiles.md puts them side by side."""

@@ -119,7 +119,7 @@ def _cached_model(path: Path, key: str, face_model):
     """The CorrectionModel cached at ``path`` when its ``cache_key`` is ``key``, else None. The key is
     read first without the arrays, so a stale model costs no read of its ~150 MB of weights and a
     valid one is read once. (Keeping models in memory across the per-take worker tasks was tried:
-    it saved no measurable time and pushed the paper profile's peak memory from 7.5 to 8.3 GiB.)"""
+    it saved no measurable time, and the paper run with it peaked at 8.3 GiB, 7.5 before.)"""
     from liplab.correction import CorrectionModel
     from liplab.modelio import model_meta
 
